@@ -1,0 +1,93 @@
+"""CBF and HOCBF constraint rows by automatic differentiation.
+
+For ``x' = f(x) + g(x) u + w`` and barriers ``h_j(x) >= 0`` with linear class-K
+gains, each barrier gives one row ``a_j . u + b_j >= 0`` (paper eqs. cbfeqt and
+minimaxcbf; the HOCBF definition of Xiao and Belta for relative degree 2):
+
+- r = 1: ``H = dh/dx (f + g u + w) + k1 h``
+  -> ``a = dh/dx g``, ``b = dh/dx (f + w) + k1 h``.
+- r = 2: ``psi1 = dh/dx (f + w) + k1 h``, ``H = dpsi1/dx (f + g u + w) + k2 psi1``
+  -> ``a = dpsi1/dx g``, ``b = dpsi1/dx (f + w) + k2 psi1``.
+
+The disturbance w is treated as a constant parameter (the episode's w is held
+fixed), so it has no time derivative in psi1's derivative. All Lie
+derivatives come from ``jax.jacfwd`` of the env's own ``barriers`` and
+``dynamics``: nothing is hand-coded per environment.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def split_kappa(kappa) -> tuple[jax.Array, jax.Array]:
+    """``(k1, k2)`` from a scalar (k1 = k2) or a pair of class-K gains."""
+    if isinstance(kappa, (tuple, list)):
+        if len(kappa) != 2:
+            raise ValueError(f"kappa must be a scalar or a pair (k1, k2), got {kappa!r}")
+        return jnp.asarray(kappa[0]), jnp.asarray(kappa[1])
+    kappa = jnp.asarray(kappa)
+    if kappa.shape == (2,):
+        return kappa[0], kappa[1]
+    if kappa.shape != ():
+        raise ValueError(f"kappa must be a scalar or a pair (k1, k2), got shape {kappa.shape}")
+    return kappa, kappa
+
+
+def first_order_terms(env, x: jax.Array, omega: jax.Array, k1) -> jax.Array:
+    """``psi1(x) = dh/dx (f(x) + w) + k1 h(x)`` for every barrier, shape (k,)."""
+    f, _ = env.dynamics(x)
+    h, lie = jax.jvp(env.barriers, (x,), (f + omega,))
+    return lie + k1 * h
+
+
+def constraint_rows(env, x: jax.Array, omega: jax.Array, kappa) -> tuple[jax.Array, jax.Array]:
+    """Rows ``(A, b)`` with ``A @ u + b >= 0`` enforcing every barrier of ``env``.
+
+    Args:
+        env: an environment exposing ``dynamics``, ``barriers`` and
+            ``relative_degrees`` (any ``dsrl_jax.envs`` env).
+        x: physical state (n,).
+        omega: disturbance estimate w_hat (n,) that the rows account for.
+        kappa: scalar class-K gain, or a pair (k1, k2) for relative degree 2.
+
+    Returns:
+        ``A`` (k, m) and ``b`` (k,), differentiable in ``x``, ``omega`` and
+        ``kappa``; jit/vmap/grad-composable.
+    """
+    n = env.state_size
+    if jnp.shape(x) != (n,) or jnp.shape(omega) != (n,):
+        raise ValueError(
+            f"x and omega must have shape ({n},), got {jnp.shape(x)} and {jnp.shape(omega)}"
+        )
+    degrees = tuple(env.relative_degrees)
+    if not degrees or any(r not in (1, 2) for r in degrees):
+        raise ValueError(f"need one relative degree (1 or 2) per barrier, got {degrees}")
+    k1, k2 = split_kappa(kappa)
+    f, g = env.dynamics(x)
+    drift = f + omega
+    rows_a, rows_b = [], []
+
+    if 1 in degrees:
+        h, jac_h = env.barriers(x), jax.jacfwd(env.barriers)(x)
+        rows_a.append(jac_h @ g)
+        rows_b.append(jac_h @ drift + k1 * h)
+    if 2 in degrees:
+        psi1 = lambda y: first_order_terms(env, y, omega, k1)  # noqa: E731
+        value, jac_psi = psi1(x), jax.jacfwd(psi1)(x)
+        rows_a.append(jac_psi @ g)
+        rows_b.append(jac_psi @ drift + k2 * value)
+
+    # Each branch computed all k barriers; keep the one matching each degree.
+    # Degrees are static, so this selection costs nothing at run time.
+    branch = {r: i for i, r in enumerate(sorted(set(degrees)))}
+    A = jnp.stack([rows_a[branch[r]][j] for j, r in enumerate(degrees)])
+    b = jnp.stack([rows_b[branch[r]][j] for j, r in enumerate(degrees)])
+    return A, b
+
+
+def barrier_condition(env, x, u, omega, kappa) -> jax.Array:
+    """``H_j(x, u, w)`` for every barrier: the value each row constrains to >= 0."""
+    A, b = constraint_rows(env, x, omega, kappa)
+    return A @ u + b

@@ -1,0 +1,169 @@
+"""Heading-locked quadcopter landing inside a glide-slope cone (paper eq.
+Quadkinematics and the cone constraint ``r^T M_gs r >= 0``).
+
+The paper commands pitch, roll and total thrust (theta, phi, T); its velocity
+``T (sin th, cos th sin ph, cos th cos ph) - g e_z`` is not affine in those.
+The shield therefore works on the thrust vector
+``v = T (sin th, cos th sin ph, cos th cos ph)``, in which the system is
+control-affine; ``thrust_to_attitude`` maps a rectified ``v`` back to the
+commands. A box ``|v_x|, |v_y| <= c``, ``v_z in [a, b]`` (a > 0) keeps
+``|phi| <= atan(c / a)``, ``|theta| <= atan(c / a)`` and
+``a <= T <= sqrt(2 c^2 + b^2)``; see docs/method.md.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+
+from dsrl_jax.envs.base import ControlAffineEnv, EnvConfig
+
+
+def thrust_to_attitude(v: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Pitch, roll and total thrust ``(theta, phi, T)`` producing thrust vector v."""
+    thrust = jnp.linalg.norm(v)
+    theta = jnp.arcsin(jnp.clip(v[0] / thrust, -1.0, 1.0))
+    phi = jnp.arctan2(v[1], v[2])
+    return theta, phi, thrust
+
+
+def attitude_to_thrust(theta: jax.Array, phi: jax.Array, thrust: jax.Array) -> jax.Array:
+    """Thrust vector of paper eq. Quadkinematics for pitch, roll and thrust."""
+    return thrust * jnp.stack(
+        [jnp.sin(theta), jnp.cos(theta) * jnp.sin(phi), jnp.cos(theta) * jnp.cos(phi)]
+    )
+
+
+def glide_slope_matrix(half_angle: float) -> jax.Array:
+    """``M_gs = diag(-cot^2 delta, -cot^2 delta, 1)`` of the paper."""
+    c2 = 1.0 / math.tan(half_angle) ** 2
+    return jnp.diag(jnp.array([-c2, -c2, 1.0], dtype=jnp.float32))
+
+
+@dataclasses.dataclass(frozen=True)
+class QuadConfig(EnvConfig):
+    """Glide-slope landing. The cone's apex is the landing site (the origin).
+
+    Attributes:
+        cone_half_angle: delta in radians, measured from the vertical axis;
+            safe iff ``z >= cot(delta) * ||(x, y)||`` (for z >= 0).
+        gravity: g in m/s^2.
+        goal: landing site (x, y, z); the paper's x_f.
+        distance_weight: scale of ``R = -||r - r_f||^2`` (the paper's reward
+            times this weight, which only rescales the critic's targets).
+    """
+
+    cone_half_angle: float = math.pi / 4
+    gravity: float = 9.81
+    goal: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    distance_weight: float = 0.1
+    start: tuple[float, ...] = (5.0, 0.0, 6.0)
+    start_spread: tuple[float, ...] = (0.2, 0.2, 0.2)
+    goal_tolerance: float = 0.3
+    action_low: tuple[float, ...] = (-2.0, -2.0, 9.81 - 3.0)
+    action_high: tuple[float, ...] = (2.0, 2.0, 9.81 + 3.0)
+    disturbance_mean: tuple[float, ...] = (0.0, 0.0, 0.0)
+    disturbance_std: tuple[float, ...] = (0.03, 0.03, 0.03)
+    shift_dims: tuple[int, ...] = (0, 1, 2)
+    state_size: int = dataclasses.field(default=3, init=False, repr=False)
+    action_size: int = dataclasses.field(default=3, init=False, repr=False)
+
+    def __post_init__(self):
+        super().__post_init__()
+        if not 0 < self.cone_half_angle < math.pi / 2:
+            raise ValueError(
+                f"cone_half_angle must lie in (0, pi/2) radians, got {self.cone_half_angle}"
+            )
+        if self.gravity <= 0 or self.distance_weight <= 0:
+            raise ValueError("gravity and distance_weight must be > 0")
+        if self.action_low[2] <= 0:
+            raise ValueError("the vertical thrust bound action_low[2] must be > 0")
+        # The start box must lie inside the cone: its lowest, widest corner.
+        (px, py, pz), (sx, sy, sz) = self.start[:3], self.start_spread[:3]
+        r_max = math.hypot(abs(px) + sx, abs(py) + sy)
+        if pz - sz <= r_max / math.tan(self.cone_half_angle):
+            raise ValueError(
+                f"start {self.start[:3]} (spread {self.start_spread[:3]}) reaches outside "
+                f"the glide-slope cone of half-angle {self.cone_half_angle}"
+            )
+
+
+class _QuadBase(ControlAffineEnv):
+    config: QuadConfig
+
+    def barriers(self, x: jax.Array) -> jax.Array:
+        r = x[:3] - jnp.asarray(self.config.goal, x.dtype)
+        m_gs = glide_slope_matrix(self.config.cone_half_angle).astype(x.dtype)
+        return (r @ m_gs @ r)[None]
+
+    @property
+    def relative_degrees(self) -> tuple[int, ...]:
+        return (self._degree,)
+
+    def goal_distance(self, x):
+        return jnp.linalg.norm(x[:3] - jnp.asarray(self.config.goal, x.dtype))
+
+    def _gravity(self, dtype) -> jax.Array:
+        return jnp.array([0.0, 0.0, -self.config.gravity], dtype)
+
+    def _cost(self, x):
+        r = x[:3] - jnp.asarray(self.config.goal, x.dtype)
+        return self.config.distance_weight * jnp.sum(r**2)
+
+
+class Quad(_QuadBase):
+    """Paper eq. Quadkinematics in thrust-vector form: ``r' = v - g e_z + w``."""
+
+    name = "quad"
+    config_cls = QuadConfig
+    _degree = 1
+
+    def dynamics(self, x):
+        return self._gravity(x.dtype), jnp.eye(3, dtype=x.dtype)
+
+    def observation(self, x):
+        return x[:3] - jnp.asarray(self.config.goal, x.dtype)
+
+    def reward(self, x, u, x_next):
+        return -self._cost(x_next)
+
+
+@dataclasses.dataclass(frozen=True)
+class Quad2Config(QuadConfig):
+    """Double-integrator quadcopter, state (r, r'), thrust-vector acceleration.
+
+    Attributes:
+        velocity_weight: weight of ``-||r'||^2`` (learning to touch down slowly).
+    """
+
+    start: tuple[float, ...] = (5.0, 0.0, 6.0, 0.0, 0.0, 0.0)
+    start_spread: tuple[float, ...] = (0.2, 0.2, 0.2, 0.0, 0.0, 0.0)
+    disturbance_mean: tuple[float, ...] = (0.0,) * 6
+    disturbance_std: tuple[float, ...] = (0.0, 0.0, 0.0, 0.03, 0.03, 0.03)
+    shift_dims: tuple[int, ...] = (3, 4, 5)
+    kappa: float | tuple[float, float] = (1.0, 1.0)
+    velocity_weight: float = 0.05
+    state_size: int = dataclasses.field(default=6, init=False, repr=False)
+    action_size: int = dataclasses.field(default=3, init=False, repr=False)
+
+
+class Quad2(_QuadBase):
+    """Physical version: ``r'' = v - g e_z + w``; the cone has relative degree 2."""
+
+    name = "quad2"
+    config_cls = Quad2Config
+    _degree = 2
+
+    def dynamics(self, x):
+        f = jnp.concatenate([x[3:6], self._gravity(x.dtype)])
+        g = jnp.concatenate([jnp.zeros((3, 3), x.dtype), jnp.eye(3, dtype=x.dtype)])
+        return f, g
+
+    def observation(self, x):
+        return jnp.concatenate([x[:3] - jnp.asarray(self.config.goal, x.dtype), x[3:6]])
+
+    def reward(self, x, u, x_next):
+        return -self._cost(x_next) - self.config.velocity_weight * jnp.sum(x_next[3:6] ** 2)

@@ -1,0 +1,145 @@
+"""CBF/HOCBF rows by autodiff against hand-derived formulas and finite differences."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dsrl_jax import cbf, envs
+
+NAMES = ("dubins1", "dubins2", "quad", "quad2")
+
+
+def _rot2(theta):
+    """First two rows of R(theta) in eq. dubinskinematics."""
+    return np.array([[np.cos(theta), -np.sin(theta), 0], [np.sin(theta), np.cos(theta), 0]])
+
+
+def hand_rows(name, env, x, w, k1, k2):
+    """Rows derived on paper for each env (one barrier)."""
+    if name in ("dubins1", "dubins2"):
+        (cx, cy, r), = env.config.obstacles
+        d = x[:2] - np.array([cx, cy])
+        h = d @ d - r**2
+        if name == "dubins1":  # h' = 2 d . (R u + w_p)
+            return 2 * d @ _rot2(x[2]), 2 * d @ w[:2] + k1 * h
+        v = x[3:5] + w[:2]  # p' = v + w_p
+        psi1 = 2 * d @ v + k1 * h
+        # psi1' = (2 v + 2 k1 d) . p' + 2 d . v', v' = R u + w_v
+        a = 2 * d @ _rot2(x[2])
+        b = (2 * v + 2 * k1 * d) @ v + 2 * d @ w[3:5] + k2 * psi1
+        return a, b
+    cot2 = 1.0 / math.tan(env.config.cone_half_angle) ** 2
+    M = np.diag([-cot2, -cot2, 1.0])
+    p = x[:3]
+    grav = np.array([0, 0, -env.config.gravity])
+    h = p @ M @ p
+    if name == "quad":  # h' = 2 M p . (v - g e_z + w)
+        return 2 * M @ p, 2 * M @ p @ (grav + w) + k1 * h
+    vel = x[3:6] + w[:3]
+    psi1 = 2 * (M @ p) @ vel + k1 * h
+    a = 2 * M @ p
+    b = (2 * M @ vel + 2 * k1 * M @ p) @ vel + 2 * (M @ p) @ (grav + w[3:6]) + k2 * psi1
+    return a, b
+
+
+def _random_state(env, rng):
+    x = np.asarray(env.config.start, dtype=np.float64) + rng.normal(scale=0.5, size=env.state_size)
+    return x
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_rows_match_hand_derivation(name):
+    env = envs.make(name)
+    rng = np.random.default_rng(0)
+    k1, k2 = 0.7, 1.9
+    with jax.enable_x64(True):
+        for _ in range(20):
+            x, w = _random_state(env, rng), rng.normal(scale=0.3, size=env.state_size)
+            A, b = cbf.constraint_rows(env, jnp.asarray(x), jnp.asarray(w), (k1, k2))
+            a_ref, b_ref = hand_rows(name, env, x, w, k1, k2)
+            np.testing.assert_allclose(A[0], a_ref, rtol=1e-12, atol=1e-12)
+            np.testing.assert_allclose(b[0], b_ref, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", ["dubins2", "quad2"])
+def test_relative_degree_two_really_has_no_direct_input(name):
+    env = envs.make(name)
+    x = jnp.asarray(env.config.start) + 0.3
+    _, g = env.dynamics(x)
+    np.testing.assert_allclose(jax.jacfwd(env.barriers)(x) @ g, 0.0, atol=1e-6)
+
+
+def _central_jacobian(fn, z, eps=1e-6):
+    cols = []
+    for i in range(z.size):
+        e = np.zeros_like(z)
+        e[i] = eps
+        cols.append((np.asarray(fn(z + e)) - np.asarray(fn(z - e))) / (2 * eps))
+    return np.stack(cols, axis=-1)
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_row_derivatives_match_finite_differences(name):
+    env = envs.make(name)
+    rng = np.random.default_rng(1)
+    kappa = (0.8, 1.3)
+    with jax.enable_x64(True):
+        x, w = _random_state(env, rng), rng.normal(scale=0.3, size=env.state_size)
+        rows_b = lambda x_, w_: cbf.constraint_rows(env, jnp.asarray(x_), jnp.asarray(w_), kappa)[1]
+        rows_a = lambda x_: cbf.constraint_rows(env, jnp.asarray(x_), jnp.asarray(w), kappa)[0]
+        db_dw = jax.jacfwd(rows_b, argnums=1)(x, w)
+        db_dx = jax.jacrev(rows_b, argnums=0)(x, w)
+        dA_dx = jax.jacfwd(rows_a)(x)
+        np.testing.assert_allclose(db_dw, _central_jacobian(lambda z: rows_b(x, z), w), atol=1e-7)
+        np.testing.assert_allclose(db_dx, _central_jacobian(lambda z: rows_b(z, w), x), atol=1e-6)
+        np.testing.assert_allclose(dA_dx, _central_jacobian(rows_a, x), atol=1e-6)
+
+
+def test_scalar_kappa_equals_equal_pair():
+    env = envs.make("dubins2")
+    x, w = jnp.asarray(env.config.start) + 0.2, jnp.full(6, 0.1)
+    A1, b1 = cbf.constraint_rows(env, x, w, 1.5)
+    A2, b2 = cbf.constraint_rows(env, x, w, (1.5, 1.5))
+    np.testing.assert_allclose(A1, A2)
+    np.testing.assert_allclose(b1, b2)
+
+
+def test_many_obstacles_give_one_row_each():
+    obstacles = ((1.5, 1.5, 0.5), (2.5, 0.5, 0.3), (0.5, 2.5, 0.4))
+    env = envs.make("dubins1", obstacles=obstacles)
+    x = jnp.array([1.0, 0.5, 0.3])
+    A, b = cbf.constraint_rows(env, x, jnp.zeros(3), 1.0)
+    assert A.shape == (3, 3) and b.shape == (3,)
+    for j, ob in enumerate(obstacles):
+        single = envs.make("dubins1", obstacles=(ob,))
+        Aj, bj = cbf.constraint_rows(single, x, jnp.zeros(3), 1.0)
+        np.testing.assert_allclose(A[j], Aj[0], rtol=1e-6)
+        np.testing.assert_allclose(b[j], bj[0], rtol=1e-6)
+
+
+@pytest.mark.parametrize("transform", [jax.jit, lambda f: f], ids=["jit", "plain"])
+@pytest.mark.parametrize("name", NAMES)
+def test_jit_vmap_grad_compose(name, transform):
+    env = envs.make(name)
+    keys = jax.random.split(jax.random.PRNGKey(0), 16)
+    xs = jax.vmap(env.sample_initial_state)(keys)
+    ws = jax.vmap(env.sample_disturbance)(keys)
+    rows = transform(jax.vmap(lambda x, w: cbf.constraint_rows(env, x, w, env.config.kappa)))
+    A, b = rows(xs, ws)
+    for i in (0, 7):
+        Ai, bi = cbf.constraint_rows(env, xs[i], ws[i], env.config.kappa)
+        np.testing.assert_allclose(A[i], Ai, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(b[i], bi, rtol=1e-5, atol=1e-4)
+    grad_fn = transform(jax.grad(lambda w: cbf.constraint_rows(env, xs[0], w, 1.0)[1].sum()))
+    assert np.all(np.isfinite(grad_fn(ws[0])))
+
+
+def test_bad_shapes_and_kappa():
+    env = envs.make("dubins1")
+    with pytest.raises(ValueError, match=r"shape \(3,\)"):
+        cbf.constraint_rows(env, jnp.zeros(4), jnp.zeros(3), 1.0)
+    with pytest.raises(ValueError, match="kappa"):
+        cbf.constraint_rows(env, jnp.zeros(3), jnp.zeros(3), (1.0, 2.0, 3.0))
