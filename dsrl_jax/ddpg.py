@@ -1,0 +1,390 @@
+"""DDPG with a differentiable shield hook (pure functions, no hidden state).
+
+The critic learns Q(s, a_R) on the *rectified* (executed) action; its target
+rectifies the target policy's action at s' as well. The actor maximises
+Q(s, shield(x, mu(s))), differentiating through the shield by default
+(DESIGN.md section 1). `shield_fn(x, u) -> u_r` acts on one physical state
+and one action and is vmapped over the batch here; `None` is the identity.
+
+Every function is pure, so a seed sweep is `jax.vmap` over (state, batch,
+key) with the config and shield broadcast. Nothing is averaged across seeds.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+
+from dsrl_jax.buffer import Transition
+
+ShieldFn = Callable[[jax.Array, jax.Array], Any]
+
+
+class Actor(nn.Module):
+    """Deterministic policy mu(s): MLP, tanh output mapped onto [low, high]."""
+
+    hidden: Sequence[int]
+    action_low: Sequence[float]
+    action_high: Sequence[float]
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> jax.Array:
+        low = jnp.asarray(self.action_low, obs.dtype)
+        high = jnp.asarray(self.action_high, obs.dtype)
+        z = obs
+        for width in self.hidden:
+            z = nn.relu(nn.Dense(width)(z))
+        # Small last layer: the initial policy sits mid-range, unsaturated.
+        z = nn.Dense(low.shape[-1], kernel_init=nn.initializers.uniform(3e-3))(z)
+        a = (high + low) / 2 + (high - low) / 2 * jnp.tanh(z)
+        # Rounding in the affine map can step past a bound; clip is exact there.
+        return jnp.clip(a, low, high)
+
+
+class Critic(nn.Module):
+    """Action-value Q(s, a): MLP on the concatenation [s, a], scalar output."""
+
+    hidden: Sequence[int]
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
+        z = jnp.concatenate([obs, action], axis=-1)
+        for width in self.hidden:
+            z = nn.relu(nn.Dense(width)(z))
+        return nn.Dense(1)(z)[..., 0]
+
+
+@dataclasses.dataclass(frozen=True)
+class DDPGConfig:
+    """DDPG hyperparameters (frozen; use `dataclasses.replace`).
+
+    Attributes:
+        actor_hidden: Actor hidden layer widths.
+        critic_hidden: Critic hidden layer widths.
+        actor_lr: Actor Adam learning rate (> 0).
+        critic_lr: Critic Adam learning rate (> 0).
+        gamma: Discount in (0, 1].
+        tau: Polyak rate in (0, 1]; 1 copies the online nets.
+        batch_size: Minibatch size the trainer samples (>= 1).
+        noise: Exploration noise, "gaussian" (default) or "ou".
+        noise_std: Gaussian std, in units of the action half-range
+            (high - low) / 2, so 0.1 on [-1, 1] is an absolute std of 0.1.
+        ou_theta: Ornstein-Uhlenbeck mean reversion per step, in (0, 1].
+        ou_sigma: OU innovation std, in units of the action half-range.
+        grad_clip_norm: Global-norm gradient clip for both nets; None = off.
+        actor_grad_through_shield: Actor loss -Q(s, shield(x, mu(s))) with the
+            gradient through the shield; if False, plain DDPG -Q(s, mu(s)).
+    """
+
+    actor_hidden: tuple[int, ...] = (64, 64)
+    critic_hidden: tuple[int, ...] = (64, 64)
+    actor_lr: float = 1e-3
+    critic_lr: float = 1e-3
+    gamma: float = 0.99
+    tau: float = 0.005
+    batch_size: int = 128
+    noise: str = "gaussian"
+    noise_std: float = 0.1
+    ou_theta: float = 0.15
+    ou_sigma: float = 0.2
+    grad_clip_norm: float | None = None
+    actor_grad_through_shield: bool = True
+
+    def __post_init__(self):
+        def bad(name, why):
+            raise ValueError(f"DDPGConfig.{name}={getattr(self, name)!r}: {why}")
+
+        for name in ("actor_hidden", "critic_hidden"):
+            widths = getattr(self, name)
+            if not isinstance(widths, tuple) or not all(
+                isinstance(w, int) and w > 0 for w in widths
+            ):
+                bad(name, "must be a tuple of positive ints")
+        for name in ("actor_lr", "critic_lr"):
+            if not getattr(self, name) > 0:
+                bad(name, "learning rate must be > 0")
+        for name in ("gamma", "tau"):
+            if not 0 < getattr(self, name) <= 1:
+                bad(name, "must lie in (0, 1]")
+        if isinstance(self.batch_size, bool) or not isinstance(self.batch_size, int):
+            bad("batch_size", "must be an int")
+        if self.batch_size < 1:
+            bad("batch_size", "must be >= 1")
+        if self.noise not in ("gaussian", "ou"):
+            bad("noise", 'must be "gaussian" or "ou"')
+        for name in ("noise_std", "ou_sigma"):
+            if not getattr(self, name) >= 0:
+                bad(name, "noise scale must be >= 0")
+        if not 0 < self.ou_theta <= 1:
+            bad("ou_theta", "must lie in (0, 1]")
+        if self.grad_clip_norm is not None and not self.grad_clip_norm > 0:
+            bad("grad_clip_norm", "must be > 0 or None")
+
+
+@struct.dataclass
+class DDPGState:
+    """Learner state of one seed. Bounds are static (they fix the actor)."""
+
+    actor_params: Any
+    critic_params: Any
+    target_actor_params: Any
+    target_critic_params: Any
+    actor_opt_state: Any
+    critic_opt_state: Any
+    step: jax.Array
+    action_low: tuple[float, ...] = struct.field(pytree_node=False, default=())
+    action_high: tuple[float, ...] = struct.field(pytree_node=False, default=())
+
+
+def _optimizer(lr: float, clip: float | None) -> optax.GradientTransformation:
+    adam = optax.adam(lr)
+    return adam if clip is None else optax.chain(optax.clip_by_global_norm(clip), adam)
+
+
+def _static_bounds(low, high) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """Bounds as tuples of floats; they must be concrete (env constants)."""
+    try:
+        lo = np.asarray(low, np.float64).reshape(-1)
+        hi = np.asarray(high, np.float64).reshape(-1)
+    except jax.errors.TracerArrayConversionError as e:
+        raise ValueError("action bounds must be concrete (not traced) arrays") from e
+    if lo.shape != hi.shape or lo.size == 0:
+        raise ValueError(f"action_low {lo.shape} and action_high {hi.shape} must match")
+    if not np.all(lo < hi):
+        raise ValueError(f"need action_low < action_high, got {lo} and {hi}")
+    return tuple(lo.tolist()), tuple(hi.tolist())
+
+
+def _nets(config: DDPGConfig, low, high) -> tuple[Actor, Critic]:
+    return Actor(config.actor_hidden, low, high), Critic(config.critic_hidden)
+
+
+def ddpg_init(
+    key: jax.Array, config: DDPGConfig, obs_size: int, action_low, action_high
+) -> DDPGState:
+    """Initialises networks, copies them into targets, and Adam states.
+
+    Args:
+        key: PRNG key; split so the actor and critic get different keys.
+        config: Hyperparameters.
+        obs_size: Observation dimension o.
+        action_low: Lower action bounds, shape (m,) (concrete).
+        action_high: Upper action bounds, shape (m,) (concrete).
+
+    Returns:
+        A fresh `DDPGState` with `step = 0`.
+    """
+    low, high = _static_bounds(action_low, action_high)
+    actor, critic = _nets(config, low, high)
+    k_actor, k_critic = jax.random.split(key)
+    obs = jnp.zeros((obs_size,), jnp.float32)
+    act0 = jnp.zeros((len(low),), jnp.float32)
+    actor_params = actor.init(k_actor, obs)
+    critic_params = critic.init(k_critic, obs, act0)
+    copy = lambda t: jax.tree.map(jnp.array, t)  # noqa: E731 - own buffers, no aliasing
+    return DDPGState(
+        actor_params=actor_params,
+        critic_params=critic_params,
+        target_actor_params=copy(actor_params),
+        target_critic_params=copy(critic_params),
+        actor_opt_state=_optimizer(config.actor_lr, config.grad_clip_norm).init(actor_params),
+        critic_opt_state=_optimizer(config.critic_lr, config.grad_clip_norm).init(critic_params),
+        step=jnp.zeros((), jnp.int32),
+        action_low=low,
+        action_high=high,
+    )
+
+
+def act(state_or_params, config: DDPGConfig, obs: jax.Array, action_low=None, action_high=None):
+    """Deterministic action mu(s) for one observation (o,) or a batch (..., o).
+
+    Args:
+        state_or_params: A `DDPGState` (its bounds are used) or actor params
+            (then `action_low` / `action_high` are required).
+        config: Hyperparameters (for the network shape).
+        obs: Observation(s).
+        action_low: Bounds, only when raw params are given.
+        action_high: Bounds, only when raw params are given.
+
+    Returns:
+        The action(s), within [low, high].
+    """
+    if isinstance(state_or_params, DDPGState):
+        params = state_or_params.actor_params
+        action_low, action_high = state_or_params.action_low, state_or_params.action_high
+    else:
+        if action_low is None or action_high is None:
+            raise ValueError("act() with raw params needs action_low and action_high")
+        params = state_or_params
+        action_low, action_high = _static_bounds(action_low, action_high)
+    actor, _ = _nets(config, action_low, action_high)
+    return actor.apply(params, obs)
+
+
+def noise_init(action_size: int) -> jax.Array:
+    """Initial exploration noise state (zeros); thread it through `explore`."""
+    return jnp.zeros((action_size,), jnp.float32)
+
+
+def explore(key: jax.Array, config: DDPGConfig, a: jax.Array, low, high, noise_state=None):
+    """Adds exploration noise to a and clips to [low, high].
+
+    Gaussian noise (default) ignores and returns `noise_state` unchanged. OU
+    noise needs it (from `noise_init`): n' = (1 - theta) n + sigma eps, the
+    caller carries n' to the next step and resets it each episode.
+
+    Args:
+        key: PRNG key for this step.
+        config: Hyperparameters.
+        a: Deterministic action, shape (m,) (or batched).
+        low: Lower bounds.
+        high: Upper bounds.
+        noise_state: OU state (same shape as a); optional for Gaussian.
+
+    Returns:
+        `(a_noisy, noise_state)`.
+    """
+    low = jnp.asarray(low, a.dtype)
+    high = jnp.asarray(high, a.dtype)
+    half = (high - low) / 2
+    eps = jax.random.normal(key, a.shape, a.dtype)
+    if config.noise == "gaussian":
+        noise = config.noise_std * eps
+    else:
+        if noise_state is None:
+            raise ValueError('noise="ou" needs a noise_state (see noise_init)')
+        noise = (1 - config.ou_theta) * noise_state + config.ou_sigma * eps
+        noise_state = noise
+    return jnp.clip(a + half * noise, low, high), noise_state
+
+
+def polyak(online, target, tau: float):
+    """Soft target update theta' <- tau theta + (1 - tau) theta'."""
+    return jax.tree.map(lambda p, t: tau * p + (1 - tau) * t, online, target)
+
+
+def _rectify(shield_fn: ShieldFn | None, x: jax.Array, u: jax.Array) -> jax.Array:
+    if shield_fn is None:
+        return u
+    out = jax.vmap(shield_fn)(x, u)
+    # Accept shields that return (u_r, info), as dsrl_jax.shield.rectify does.
+    return out[0] if isinstance(out, tuple) else out
+
+
+def critic_loss(
+    critic_params, state: DDPGState, batch: Transition, config: DDPGConfig, shield_fn=None
+) -> tuple[jax.Array, tuple[jax.Array, jax.Array]]:
+    """TD loss MSE(Q(s, a_R), y), y = r + gamma (1 - done) Q'(s', shield(x', mu'(s'))).
+
+    Args:
+        critic_params: Critic parameters to evaluate (differentiated).
+        state: Supplies the target networks and the action bounds.
+        batch: A `Transition` with leading batch axis B.
+        config: Hyperparameters.
+        shield_fn: Per-sample shield `(x, u) -> u_r`; None = identity.
+
+    Returns:
+        `(loss, (q, y))` with q, y of shape (B,).
+    """
+    actor, critic = _nets(config, state.action_low, state.action_high)
+    # The executed action at s' would be rectified too.
+    next_u = actor.apply(state.target_actor_params, batch.next_obs)
+    next_u = _rectify(shield_fn, batch.next_x, next_u)
+    next_q = critic.apply(state.target_critic_params, batch.next_obs, next_u)
+    y = jax.lax.stop_gradient(batch.reward + config.gamma * (1 - batch.done) * next_q)
+    # The critic learns on the executed (rectified) action, not the proposal.
+    q = critic.apply(critic_params, batch.obs, batch.action_rect)
+    return jnp.mean((q - y) ** 2), (q, y)
+
+
+def actor_loss(
+    actor_params, state: DDPGState, batch: Transition, config: DDPGConfig, shield_fn=None
+) -> jax.Array:
+    """Actor loss -mean Q(s, shield(x, mu(s))), or -mean Q(s, mu(s)) if the flag is off.
+
+    Args:
+        actor_params: Actor parameters to evaluate (differentiated).
+        state: Supplies the critic parameters and the action bounds.
+        batch: A `Transition` with leading batch axis B.
+        config: Hyperparameters (`actor_grad_through_shield` picks the loss).
+        shield_fn: Per-sample shield `(x, u) -> u_r`; None = identity.
+
+    Returns:
+        The scalar loss.
+    """
+    actor, critic = _nets(config, state.action_low, state.action_high)
+    u = actor.apply(actor_params, batch.obs)
+    if config.actor_grad_through_shield:
+        u = _rectify(shield_fn, batch.x, u)
+    return -jnp.mean(critic.apply(state.critic_params, batch.obs, u))
+
+
+def ddpg_update(
+    state: DDPGState,
+    batch: Transition,
+    key: jax.Array,
+    config: DDPGConfig,
+    shield_fn: ShieldFn | None = None,
+) -> tuple[DDPGState, dict[str, jax.Array]]:
+    """One critic step, one actor step (on the updated critic), Polyak targets.
+
+    Args:
+        state: Learner state of one seed.
+        batch: A `Transition` with leading batch axis B.
+        key: PRNG key; plain DDPG is deterministic, so it is unused and only
+            kept so stochastic variants keep the same signature.
+        config: Hyperparameters (static).
+        shield_fn: `shield_fn(x (n,), u (m,)) -> u_r (m,)`, differentiable in
+            u; vmapped over the batch. None means identity.
+
+    Returns:
+        `(new_state, metrics)`; metrics are scalars: critic_loss, actor_loss,
+        q_mean, target_mean, critic_grad_norm, actor_grad_norm, and `finite`
+        (all losses and gradients finite).
+    """
+    del key
+    actor_opt = _optimizer(config.actor_lr, config.grad_clip_norm)
+    critic_opt = _optimizer(config.critic_lr, config.grad_clip_norm)
+
+    (c_loss, (q, y)), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
+        state.critic_params, state, batch, config, shield_fn
+    )
+    updates, critic_opt_state = critic_opt.update(c_grads, state.critic_opt_state)
+    critic_params = optax.apply_updates(state.critic_params, updates)
+
+    # Actor against the freshly updated critic, as in standard DDPG.
+    a_loss, a_grads = jax.value_and_grad(actor_loss)(
+        state.actor_params, state.replace(critic_params=critic_params), batch, config, shield_fn
+    )
+    updates, actor_opt_state = actor_opt.update(a_grads, state.actor_opt_state)
+    actor_params = optax.apply_updates(state.actor_params, updates)
+
+    new_state = state.replace(
+        actor_params=actor_params,
+        critic_params=critic_params,
+        target_actor_params=polyak(actor_params, state.target_actor_params, config.tau),
+        target_critic_params=polyak(critic_params, state.target_critic_params, config.tau),
+        actor_opt_state=actor_opt_state,
+        critic_opt_state=critic_opt_state,
+        step=state.step + 1,
+    )
+    checks = [jnp.isfinite(c_loss), jnp.isfinite(a_loss)]
+    checks += [jnp.all(jnp.isfinite(g)) for g in jax.tree.leaves((c_grads, a_grads))]
+    metrics = {
+        "critic_loss": c_loss,
+        "actor_loss": a_loss,
+        "q_mean": jnp.mean(q),
+        "target_mean": jnp.mean(y),
+        "critic_grad_norm": optax.global_norm(c_grads),
+        "actor_grad_norm": optax.global_norm(a_grads),
+        "finite": jnp.all(jnp.stack(checks)),
+    }
+    return new_state, metrics
