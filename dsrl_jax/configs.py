@@ -1,0 +1,186 @@
+"""Frozen training configs with a tuned default per environment.
+
+``get(name)`` returns the default ``Config`` of an env; change it with
+``dataclasses.replace`` (or ``Config.override`` with dotted keys, as the CLI
+does). Everything is validated on construction with errors that name the
+field.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import typing
+from typing import Any
+
+from dsrl_jax import envs
+from dsrl_jax.ddpg import DDPGConfig
+from dsrl_jax.envs.base import EnvConfig
+from dsrl_jax.shield import MODES
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """One training run (all seeds share it).
+
+    Attributes:
+        env: environment name (``dsrl_jax.envs.names()``).
+        env_config: the environment's config (None: its defaults).
+        shield: shield mode, one of ``dsrl_jax.shield.MODES``.
+        kappa: class-K gain(s) of the CBF rows (None: the env's default).
+        episodes: training episodes.
+        chunk_episodes: episodes per compiled chunk; the host logs, shows
+            progress and checkpoints between chunks.
+        warmup_steps: env steps with uniformly random actions and no updates.
+        buffer_capacity: replay capacity (static).
+        ddpg: learner hyperparameters.
+        omega_lr: ascent step alpha of paper eq. GAupdate (units of w when
+            ``omega_normalize``); must be > 0.
+        omega_steps: ascent steps at the end of each episode (dsrl only).
+        omega_samples: prior samples w0 (from the buffer) per ascent step.
+        omega_normalize: normalised-gradient ascent (see ``dro.ascent_step``).
+        rho_d: single-level ball radius (None: the env's rho).
+        eval_episodes: deterministic evaluation rollouts per training episode
+            (their success and violations are the run's reported figures).
+    """
+
+    env: str = "dubins1"
+    env_config: EnvConfig | None = None
+    shield: str = "nominal"
+    kappa: float | tuple[float, float] | None = None
+    episodes: int = 100
+    chunk_episodes: int = 10
+    warmup_steps: int = 1000
+    buffer_capacity: int = 50_000
+    ddpg: DDPGConfig = DDPGConfig()
+    omega_lr: float = 0.05
+    omega_steps: int = 1
+    omega_samples: int = 4
+    omega_normalize: bool = True
+    rho_d: float | None = None
+    eval_episodes: int = 1
+
+    def __post_init__(self):
+        if self.env not in envs.names():
+            raise ValueError(f"unknown env {self.env!r}; valid: {', '.join(envs.names())}")
+        if self.env_config is None:
+            object.__setattr__(self, "env_config", envs.make(self.env).config)
+        elif not isinstance(self.env_config, envs.ENVIRONMENTS[self.env].config_cls):
+            raise ValueError(f"env_config must be a {self.env} config")
+        if self.shield not in MODES:
+            raise ValueError(f"unknown shield {self.shield!r}; valid: {', '.join(MODES)}")
+        for name in ("episodes", "chunk_episodes", "buffer_capacity", "omega_samples",
+                     "eval_episodes"):
+            if int(getattr(self, name)) != getattr(self, name) or getattr(self, name) < 1:
+                raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)}")
+        if self.warmup_steps < self.ddpg.batch_size:
+            raise ValueError(f"warmup_steps ({self.warmup_steps}) must be >= ddpg.batch_size "
+                             f"({self.ddpg.batch_size}) so the first update has a full batch")
+        if not (math.isfinite(self.omega_lr) and self.omega_lr > 0):
+            raise ValueError(f"omega_lr (ascent step) must be > 0, got {self.omega_lr}: the "
+                             "ascent maximises the loss, a negative step would minimise it")
+        if self.omega_steps < 0:
+            raise ValueError(f"omega_steps must be >= 0, got {self.omega_steps}")
+        if self.rho_d is not None and not self.rho_d > 0:
+            raise ValueError(f"rho_d (ball radius) must be > 0, got {self.rho_d}")
+        if self.kappa is not None:
+            ks = self.kappa if isinstance(self.kappa, tuple) else (self.kappa,)
+            if len(ks) not in (1, 2) or not all(k > 0 for k in ks):
+                raise ValueError(f"kappa must be a positive scalar or pair, got {self.kappa}")
+
+    # ----- derived values ----------------------------------------------------
+    def make_env(self):
+        return envs.ENVIRONMENTS[self.env](self.env_config)
+
+    @property
+    def class_k(self):
+        return self.env_config.kappa if self.kappa is None else self.kappa
+
+    @property
+    def ball_radius(self) -> float:
+        return self.env_config.rho if self.rho_d is None else self.rho_d
+
+    # ----- (de)serialisation and overrides --------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> Config:
+        data = dict(data)
+        env_cls = envs.ENVIRONMENTS[data["env"]].config_cls
+        data["env_config"] = _build(env_cls, data["env_config"])
+        data["ddpg"] = _build(DDPGConfig, data["ddpg"])
+        return cls(**{k: _tupled(v) for k, v in data.items()})
+
+    def override(self, **dotted: Any) -> Config:
+        """Replace fields by dotted name: ``episodes``, ``ddpg.actor_lr``, ``env.dt``."""
+        flat = self.to_dict()
+        for key, value in dotted.items():
+            section, _, field = key.partition(".")
+            target = {"env": "env_config"}.get(section, section) if field else None
+            if field:
+                if target not in ("env_config", "ddpg") or field not in flat[target]:
+                    raise ValueError(f"unknown config field {key!r}; valid: {field_names(self)}")
+                flat[target][field] = value
+            elif key in flat and key not in ("env_config", "ddpg"):
+                flat[key] = value
+            else:
+                raise ValueError(f"unknown config field {key!r}; valid: {field_names(self)}")
+        if flat["env"] != self.env:  # a different env brings its own defaults
+            flat["env_config"] = dataclasses.asdict(get(flat["env"]).env_config)
+        return Config.from_dict(flat)
+
+
+def _tupled(value):
+    if isinstance(value, list):
+        return tuple(_tupled(v) for v in value)
+    return value
+
+
+def _build(cls, values: dict[str, Any]):
+    init = {f.name for f in dataclasses.fields(cls) if f.init}
+    return cls(**{k: _tupled(v) for k, v in values.items() if k in init})
+
+
+def field_names(config: Config) -> list[str]:
+    """Every overridable field as a dotted name."""
+    out = [f.name for f in dataclasses.fields(config) if f.name not in ("env_config", "ddpg")]
+    out += [f"env.{f.name}" for f in dataclasses.fields(config.env_config) if f.init]
+    out += [f"ddpg.{f.name}" for f in dataclasses.fields(config.ddpg)]
+    return out
+
+
+def field_type(config: Config, dotted: str):
+    """The annotated type of a dotted field (for parsing CLI strings)."""
+    section, _, field = dotted.partition(".")
+    owner = {"env": type(config.env_config), "ddpg": DDPGConfig}.get(section) if field else Config
+    hints = typing.get_type_hints(owner)
+    return hints[field or section]
+
+
+# Tuned per env: see docs/method.md for how these were chosen.
+_DEFAULTS: dict[str, dict[str, Any]] = {
+    "dubins1": {},
+    "dubins2": {},
+    "quad": {},
+    "quad2": {},
+}
+
+
+def get(name: str) -> Config:
+    """The default (tuned) config of environment ``name``."""
+    if name not in envs.names():
+        raise ValueError(f"unknown env {name!r}; valid: {', '.join(envs.names())}")
+    overrides = dict(_DEFAULTS[name])
+    env_overrides = overrides.pop("env", {})
+    ddpg_overrides = overrides.pop("ddpg", {})
+    return Config(
+        env=name,
+        env_config=envs.make(name, **env_overrides).config,
+        ddpg=dataclasses.replace(DDPGConfig(), **ddpg_overrides),
+        **overrides,
+    )

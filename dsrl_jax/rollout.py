@@ -1,0 +1,76 @@
+"""Differentiable shielded rollouts of a deterministic policy.
+
+One ``lax.scan`` over the horizon: observe, act, shield, step. It is what the
+per-episode evaluation, the worst-case search (paper eq. loss) and
+``dsrl_jax.evaluate`` all run, so the three agree by construction.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from dsrl_jax import shield as shield_lib
+
+
+class Rollout(NamedTuple):
+    """A shielded trajectory; step arrays have leading axis T.
+
+    Attributes:
+        states: (T + 1, n) physical states, the initial one first.
+        actions_rl: (T, m) policy actions before the shield.
+        actions: (T, m) rectified (executed) actions.
+        rewards: (T,) rewards.
+        barriers: (T + 1, k) barrier values along the trajectory.
+        multipliers: (T, k) shield KKT multipliers (0 where inactive).
+        infeasible: (T,) whether the shield's QP was infeasible.
+    """
+
+    states: jax.Array
+    actions_rl: jax.Array
+    actions: jax.Array
+    rewards: jax.Array
+    barriers: jax.Array
+    multipliers: jax.Array
+    infeasible: jax.Array
+
+
+def rollout(env, policy_fn, x0, w, omega_hat, params: shield_lib.ShieldParams, horizon=None):
+    """Roll out ``policy_fn(obs) -> u`` through the shield for ``horizon`` steps.
+
+    Args:
+        env: a ``dsrl_jax.envs`` environment.
+        policy_fn: deterministic policy of one observation.
+        x0: initial physical state (n,).
+        w: the true disturbance acting on the system (n,), held over the run.
+        omega_hat: the disturbance the shield's rows account for (n,).
+        params: shield mode and gains.
+        horizon: number of steps (default ``env.horizon``).
+
+    Returns:
+        A ``Rollout``; differentiable in ``x0``, ``w``, ``omega_hat`` and the
+        policy's parameters (through the QP's implicit gradient).
+    """
+    horizon = env.horizon if horizon is None else horizon
+    lo, hi = env.action_low, env.action_high
+
+    def step(x, _):
+        u_rl = policy_fn(env.observation(x))
+        u, info = shield_lib.rectify(u_rl, x, omega_hat, env, params)
+        u = jnp.clip(u, lo, hi)  # as env.step does: the actuator saturates
+        x_next = env.transition(x, u, w)
+        out = (u_rl, u, env.reward(x, u, x_next), env.barriers(x_next), info.multipliers,
+               ~info.feasible)
+        return x_next, (x_next, out)
+
+    _, (xs, (u_rl, u, r, h, lam, infeasible)) = jax.lax.scan(step, x0, None, length=horizon)
+    states = jnp.concatenate([x0[None], xs])
+    barriers = jnp.concatenate([env.barriers(x0)[None], h])
+    return Rollout(states, u_rl, u, r, barriers, lam, infeasible)
+
+
+def discounted_return(rewards: jax.Array, gamma) -> jax.Array:
+    """``sum_k gamma^k R_k``; paper eq. loss is its negative."""
+    return jnp.sum(rewards * gamma ** jnp.arange(rewards.shape[-1]), axis=-1)
