@@ -1,0 +1,96 @@
+"""Reduced KKT systems of a fixed active pattern (private helpers of `dsrl_jax.qp`).
+
+Once the active pattern of the projection is known -- the rows R with a
+positive multiplier and the coordinates clamped to a bound -- the solution is
+the solution of a small linear system. The same system gives the exact
+multipliers (forward "polish") and, differentiated, the tangents (backward).
+Inactive rows and clamped coordinates never enter the system.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def box_pattern(w: jax.Array, lo: jax.Array, hi: jax.Array) -> tuple[jax.Array, ...]:
+    """Classifies coordinates of w = u_ref + A^T lam against the box.
+
+    A coordinate is free only when strictly inside (lo, hi); ties go to the
+    bound (and to `lo` when lo == hi), i.e. weakly active bounds are kept.
+
+    Returns:
+        (free, clamped_lo, clamped_hi) boolean masks of shape (m,).
+    """
+    clo = w <= lo
+    chi = (w >= hi) & ~clo
+    return ~(clo | chi), clo, chi
+
+
+def psd_solve(G: jax.Array, y: jax.Array, rows: jax.Array) -> jax.Array:
+    """Minimum-norm solution of G x = y restricted to the `rows` mask.
+
+    G is symmetric PSD (a Gram matrix of active rows). Linearly dependent
+    active rows make G singular, so a Jacobi-scaled pseudo-inverse is used:
+    it returns the minimum-norm multiplier change (a generalised Jacobian).
+    """
+    k = G.shape[0]
+    both = rows[:, None] & rows[None, :]
+    G = jnp.where(both, G, 0.0)
+    diag = jnp.diagonal(G)
+    scale = jnp.where(rows & (diag > 0), jax.lax.rsqrt(jnp.where(diag > 0, diag, 1.0)), 0.0)
+    Gs = scale[:, None] * G * scale[None, :]
+    if k == 1:
+        g = Gs[0, 0]
+        x = jnp.where(g > 0.5, (scale * y) / jnp.where(g > 0.5, g, 1.0), 0.0)
+        return x * scale
+    evals, vecs = jnp.linalg.eigh(Gs)
+    cutoff = k * 64 * jnp.finfo(G.dtype).eps * jnp.maximum(jnp.max(evals), 1.0)
+    inv = jnp.where(evals > cutoff, 1.0 / jnp.where(evals > cutoff, evals, 1.0), 0.0)
+    x = vecs @ (inv * (vecs.T @ (scale * y)))
+    return jnp.where(rows, x * scale, 0.0)
+
+
+def polish(u_ref, A, b, lo, hi, rows, free, clo):
+    """Exact multipliers and solution for a given active pattern.
+
+    Solves A_RF (u_ref_F + A_RF^T lam_R) + A_RC u_C + b_R = 0 for lam_R.
+
+    Args:
+        u_ref, A, b, lo, hi: problem data (b may include a fixed slack).
+        rows: (k,) mask of active rows.
+        free: (m,) mask of free coordinates; clamped ones sit at `lo` where
+            `clo`, else at `hi`.
+
+    Returns:
+        (u, lam) with lam >= 0 and zero off `rows`.
+    """
+    bound = jnp.where(clo, lo, hi)
+    M = jnp.where(rows[:, None] & free[None, :], A, 0.0)
+    Ac = jnp.where(rows[:, None] & ~free[None, :], A, 0.0)
+    rhs = -(M @ u_ref + Ac @ bound + b)
+    lam = psd_solve(M @ M.T, rhs, rows)
+    lam = jnp.maximum(lam, 0.0)
+    u = jnp.where(free, u_ref + A.T @ lam, bound)
+    return jnp.clip(u, lo, hi), lam
+
+
+def pattern_jvp(primals, tangents):
+    """Tangents (du, dlam) of the projection on its active pattern.
+
+    Differentiates u_F = u_ref_F + A_RF^T lam_R, u_C = bound_C and
+    A_R u + b_R = 0 (rows R: lam > 0; box pattern from u_ref + A^T lam).
+    Linear in the tangents, so reverse mode follows by transposition.
+    """
+    u_ref, A, b, lo, hi, u, lam = primals
+    du_ref, dA, db, dlo, dhi = tangents
+    rows = lam > 0
+    free, clo, _ = box_pattern(u_ref + A.T @ lam, lo, hi)
+    dbound = jnp.where(clo, dlo, dhi)
+    v = du_ref + dA.T @ lam
+    M = jnp.where(rows[:, None] & free[None, :], A, 0.0)
+    Ac = jnp.where(rows[:, None] & ~free[None, :], A, 0.0)
+    rhs = dA @ u + Ac @ dbound + db
+    dlam = -psd_solve(M @ M.T, M @ jnp.where(free, v, 0.0) + rhs, rows)
+    du = jnp.where(free, v + A.T @ dlam, dbound)
+    return du, dlam
