@@ -102,6 +102,10 @@ class DDPGConfig:
         def bad(name, why):
             raise ValueError(f"DDPGConfig.{name}={getattr(self, name)!r}: {why}")
 
+        for name in ("actor_lr", "critic_lr", "gamma", "tau", "noise_std", "ou_theta", "ou_sigma"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int | float):
+                bad(name, "must be a real number")
         for name in ("actor_hidden", "critic_hidden"):
             widths = getattr(self, name)
             if not isinstance(widths, tuple) or not all(

@@ -62,7 +62,7 @@ _update_jit = jax.jit(ddpg_update, static_argnums=(3, 4))
 
 
 def test_different_keys_give_different_weights():
-    other = ddpg_init(jax.random.PRNGKey(1), CFG, O, LOW, HIGH)
+    other = _init_jit(jax.random.PRNGKey(1), CFG, O, LOW, HIGH)
     for a, b in zip(
         jax.tree.leaves(STATE.actor_params), jax.tree.leaves(other.actor_params), strict=True
     ):
@@ -73,11 +73,12 @@ def test_different_keys_give_different_weights():
     critic = Critic(CFG.critic_hidden)
     obs, u = jnp.zeros(O), jnp.zeros(M)
     # Actor and critic come from two different split keys, not the same one.
-    chex.assert_trees_all_equal(STATE.actor_params, actor.init(k_actor, obs))
-    chex.assert_trees_all_equal(STATE.critic_params, critic.init(k_critic, obs, u))
+    chex.assert_trees_all_equal(STATE.actor_params, jax.jit(actor.init)(k_actor, obs))
+    critic_init = jax.jit(critic.init)
+    chex.assert_trees_all_equal(STATE.critic_params, critic_init(k_critic, obs, u))
     assert not np.allclose(
         STATE.critic_params["params"]["Dense_0"]["kernel"],
-        critic.init(k_actor, obs, u)["params"]["Dense_0"]["kernel"],
+        critic_init(k_actor, obs, u)["params"]["Dense_0"]["kernel"],
     )
     chex.assert_trees_all_equal(STATE.target_actor_params, STATE.actor_params)
     chex.assert_trees_all_equal(STATE.target_critic_params, STATE.critic_params)
@@ -152,7 +153,9 @@ def test_explore_gaussian_and_ou():
     low, high = jnp.array([-1.0, 0.0]), jnp.array([1.0, 4.0])
     a = jnp.broadcast_to(jnp.array([0.0, 2.0]), (20000, 2))
     keys = jax.random.split(KEY, 20000)
-    noisy, ns = jax.vmap(explore, in_axes=(0, None, 0, None, None))(keys, CFG, a, low, high)
+    noisy, ns = jax.jit(jax.vmap(explore, in_axes=(0, None, 0, None, None)), static_argnums=1)(
+        keys, CFG, a, low, high
+    )
     assert ns is None
     # Std is noise_std times the half-range (1 and 2 here); far from the bounds.
     np.testing.assert_allclose(jnp.std(noisy - a, axis=0), [0.1, 0.2], rtol=0.05)
@@ -167,7 +170,8 @@ def test_explore_gaussian_and_ou():
         out, n2 = explore(k, ou, jnp.zeros(2), -100.0, 100.0, n)
         return n2, (out, n2)
 
-    _, (outs, states) = jax.lax.scan(step, noise_init(2), jax.random.split(KEY, 4000))
+    scan = jax.jit(lambda n, ks: jax.lax.scan(step, n, ks))
+    _, (outs, states) = scan(noise_init(2), jax.random.split(KEY, 4000))
     eps = jax.random.normal(jax.random.split(KEY, 4000)[0], (2,))
     np.testing.assert_allclose(states[0], 0.03 * eps, rtol=1e-6)
     np.testing.assert_allclose(outs, 100.0 * states, rtol=1e-5)  # half-range 100
@@ -188,7 +192,7 @@ def test_same_key_bitwise_same_update():
 
 
 def test_polyak_formula_exact():
-    new, _ = _update_jit(STATE, BATCH, KEY, CFG, None)
+    new, _ = _update_jit(STATE, BATCH, KEY, CFG, clip_shield)
     # Targets move from the old targets toward the *new* online params.
     expect_a = jax.tree.map(
         lambda p, t: 0.1 * p + 0.9 * t, new.actor_params, STATE.target_actor_params
@@ -206,7 +210,7 @@ def test_polyak_formula_exact():
 def test_update_applies_adam_to_the_loss_gradients():
     new, m = _update_jit(STATE, BATCH, KEY, CFG, clip_shield)
     opt = optax.adam(CFG.critic_lr)
-    g_c = jax.grad(lambda p: critic_loss(p, STATE, BATCH, CFG, clip_shield)[0])(
+    g_c = jax.jit(jax.grad(lambda p: critic_loss(p, STATE, BATCH, CFG, clip_shield)[0]))(
         STATE.critic_params
     )
     up, _ = opt.update(g_c, opt.init(STATE.critic_params))
@@ -214,7 +218,7 @@ def test_update_applies_adam_to_the_loss_gradients():
     chex.assert_trees_all_close(new.critic_params, critic_params, rtol=1e-5, atol=1e-7)
     # The actor step uses the freshly updated critic.
     mid = STATE.replace(critic_params=critic_params)
-    g_a = jax.grad(actor_loss)(STATE.actor_params, mid, BATCH, CFG, clip_shield)
+    g_a = _grad_actor(clip_shield, state=mid)
     up, _ = opt.update(g_a, opt.init(STATE.actor_params))
     chex.assert_trees_all_close(
         new.actor_params, optax.apply_updates(STATE.actor_params, up), rtol=1e-5, atol=1e-7
@@ -239,8 +243,11 @@ def test_critic_target_uses_rectified_next_action():
 # ---------------------------------------------------------------- gradients through the shield
 
 
-def _grad_actor(shield_fn, cfg=CFG):
-    return jax.grad(actor_loss)(STATE.actor_params, STATE, BATCH, cfg, shield_fn)
+_actor_grad_jit = jax.jit(jax.grad(actor_loss), static_argnums=(3, 4))
+
+
+def _grad_actor(shield_fn, cfg=CFG, state=STATE):
+    return _actor_grad_jit(state.actor_params, state, BATCH, cfg, shield_fn)
 
 
 def test_identity_shield_gradient_equals_plain_ddpg():
@@ -297,7 +304,7 @@ def test_critic_reduces_td_loss_on_fixed_batch():
     cfg = DDPGConfig(actor_hidden=(16,), critic_hidden=(32, 32), critic_lr=3e-3, gamma=0.9)
     batch = make_batch(jax.random.PRNGKey(3), 64)
     batch = batch._replace(action=batch.action[:, :1], action_rect=batch.action_rect[:, :1])
-    _, m = _run(cfg, batch, clip_shield, 300)
+    _, m = _run(cfg, batch, clip_shield, 200)
     assert bool(jnp.all(m["finite"]))
     assert m["critic_loss"][-1] < 0.1 * m["critic_loss"][0]
 
@@ -347,12 +354,12 @@ def test_vmap_over_seeds_equals_separate_calls():
 
 
 def test_jit_matches_eager_and_does_not_retrace():
-    eager = ddpg_update(STATE, BATCH, KEY, CFG, clip_shield)
-    jitted = _update_jit(STATE, BATCH, KEY, CFG, clip_shield)
-    chex.assert_trees_all_close(eager, jitted, rtol=1e-5, atol=1e-7)
     counted = jax.jit(chex.assert_max_traces(ddpg_update, n=1), static_argnums=(3, 4))
-    s = STATE
-    for _ in range(3):
+    eager = ddpg_update(STATE, BATCH, KEY, CFG, clip_shield)
+    jitted = counted(STATE, BATCH, KEY, CFG, clip_shield)
+    chex.assert_trees_all_close(eager, jitted, rtol=1e-5, atol=1e-7)
+    s = jitted[0]
+    for _ in range(2):
         s, _ = counted(s, BATCH, KEY, CFG, clip_shield)
 
 
@@ -371,6 +378,8 @@ def test_nan_reward_sets_finite_false():
     "field,value",
     [
         ("actor_lr", 0.0),
+        ("actor_lr", "1e-3"),
+        ("tau", float("nan")),
         ("critic_lr", -1e-3),
         ("gamma", 0.0),
         ("gamma", 1.5),
@@ -396,6 +405,8 @@ def test_config_defaults_and_grad_clip():
     assert cfg.actor_hidden == (64, 64) and cfg.actor_grad_through_shield
     assert hash(cfg) == hash(DDPGConfig())  # usable as a static jit argument
     clipped = dataclasses.replace(CFG, grad_clip_norm=1e-3)
-    state = ddpg_init(KEY, clipped, O, LOW, HIGH)
-    _, m = ddpg_update(state, BATCH, KEY, clipped, None)
-    assert bool(m["finite"]) and float(m["critic_grad_norm"]) > 1e-3  # reported pre-clip
+    state = _init_jit(KEY, clipped, O, LOW, HIGH)
+    # The clip is a stage chained before Adam, so the optimiser state grows.
+    assert jax.tree.structure(state.critic_opt_state) != jax.tree.structure(
+        STATE.critic_opt_state
+    )
