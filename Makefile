@@ -1,8 +1,14 @@
 PY ?= .venv/bin/python
 ENV ?= dubins1
 SEEDS ?= 3
+SHIELD ?= nominal
+EPISODES ?=
+OUT ?=
 
-.PHONY: install test test-fast lint bench bench-qp
+EPISODES_ARG = $(if $(EPISODES),--episodes $(EPISODES),)
+OUT_ARG = $(if $(OUT),--out $(OUT),)
+
+.PHONY: install test test-fast lint bench bench-qp bench-train train sweep
 
 install:
 	python3 -m venv .venv
@@ -18,7 +24,16 @@ test-fast:
 lint:
 	.venv/bin/ruff check dsrl_jax tests experiments benchmarks
 
-bench: bench-qp
+train:
+	$(PY) -m dsrl_jax train --env $(ENV) --shield $(SHIELD) --seeds $(SEEDS) $(EPISODES_ARG) $(OUT_ARG)
+
+sweep:
+	$(PY) -m dsrl_jax sweep --env $(ENV) --shield $(SHIELD) --seeds $(SEEDS) $(EPISODES_ARG) $(OUT_ARG)
+
+bench: bench-qp bench-train
 
 bench-qp:
 	$(PY) -m benchmarks.bench_qp --out docs/benchmarks.md
+
+bench-train:
+	$(PY) -m benchmarks.bench_train --out docs/benchmarks.md

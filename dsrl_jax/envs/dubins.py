@@ -31,12 +31,15 @@ class DubinsConfig(EnvConfig):
             ``h = ||p - c||^2 - radius^2`` each.
         distance_weight: d in ``R = -d ||p - p_f||^2 - s``.
         step_penalty: s, the per-step cost (minimum-time incentive).
+        distance_power: exponent of the goal distance in the reward; 2 is the
+            paper's ``||p - p_f||^2``, 1 keeps a non-vanishing pull at the goal.
     """
 
     goal: tuple[float, float] = (3.0, 3.0)
     obstacles: tuple[tuple[float, float, float], ...] = ((1.5, 1.5, 0.5),)
     distance_weight: float = 1.0
     step_penalty: float = 0.1
+    distance_power: float = 2.0
 
     def __post_init__(self):
         super().__post_init__()
@@ -58,6 +61,8 @@ class DubinsConfig(EnvConfig):
                     f"start {self.start[:2]} (spread {self.start_spread[:2]}) reaches "
                     f"inside obstacle {obs}"
                 )
+        if not self.distance_power > 0:
+            raise ValueError(f"distance_power must be > 0, got {self.distance_power}")
         if self.distance_weight <= 0 or self.step_penalty < 0:
             raise ValueError("distance_weight must be > 0 and step_penalty >= 0")
 
@@ -82,7 +87,12 @@ class _DubinsBase(ControlAffineEnv):
 
     def _position_cost(self, x: jax.Array) -> jax.Array:
         c = self.config
-        return c.distance_weight * jnp.sum(self._goal_offset(x) ** 2) + c.step_penalty
+        sq = jnp.sum(self._goal_offset(x) ** 2)
+        if c.distance_power == 2.0:
+            dist_term = sq
+        else:  # safe at the goal itself: d/dx sqrt(0) would be inf
+            dist_term = jnp.where(sq > 0, jnp.where(sq > 0, sq, 1.0) ** (c.distance_power / 2), 0.0)
+        return c.distance_weight * dist_term + c.step_penalty
 
 
 @dataclasses.dataclass(frozen=True)

@@ -1,0 +1,101 @@
+"""Training-engine throughput: env steps/s (with one DDPG update per step,
+the actor's gradient through the QP) at several seed counts, and the compile
+time of the episode chunk. Writes a section of docs/benchmarks.md.
+
+Run: .venv/bin/python -m benchmarks.bench_train --out docs/benchmarks.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+from dsrl_jax import configs, train
+from dsrl_jax.runner import seed_keys
+
+START, END = "<!-- bench-train:start -->", "<!-- bench-train:end -->"
+
+
+def measure(env: str, shield: str, seeds: int, episodes: int = 2) -> dict:
+    cfg = configs.get(env).override(shield=shield, warmup_steps=128, episodes=episodes)
+    fns = train.make_train_fns(cfg)
+    state = jax.jit(jax.vmap(fns.init))(seed_keys(0, seeds))
+    chunk = jax.jit(jax.vmap(fns.run_chunk, in_axes=(0, None, None)), static_argnums=2)
+    t = time.perf_counter()
+    compiled = chunk.lower(state, jnp.int32(0), episodes).compile()
+    compile_s = time.perf_counter() - t
+    state, m = compiled(state, jnp.int32(0))  # warm: past the warm-up, buffers filled
+    jax.block_until_ready(m)
+    t = time.perf_counter()
+    state, m = compiled(state, jnp.int32(episodes))
+    jax.block_until_ready(m)
+    run_s = time.perf_counter() - t
+    steps = seeds * episodes * fns.env.horizon
+    return {"env": env, "shield": shield, "seeds": seeds, "steps_per_s": steps / run_s,
+            "compile_s": compile_s}
+
+
+def machine() -> str:
+    cpu = "unknown CPU"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    import os
+
+    return f"{cpu}, {os.cpu_count()} cores, {platform.python_version()}, jax {jax.__version__}"
+
+
+def write_section(path: Path, body: str) -> None:
+    text = path.read_text() if path.exists() else "# Benchmarks\n"
+    section = f"{START}\n{body}\n{END}"
+    if START in text and END in text:
+        text = text[: text.index(START)] + section + text[text.index(END) + len(END):]
+    else:
+        text = text.rstrip() + "\n\n" + section + "\n"
+    path.write_text(text)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser()
+    p.add_argument("--out", default="docs/benchmarks.md")
+    p.add_argument("--seeds", default="1,8,32,64")
+    p.add_argument("--env", default="dubins1")
+    p.add_argument("--shields", default="nominal,dsrl")
+    args = p.parse_args(argv)
+    rows = []
+    for shield in args.shields.split(","):
+        for seeds in (int(s) for s in args.seeds.split(",")):
+            r = measure(args.env, shield, seeds)
+            print(r, flush=True)
+            rows.append(r)
+    lines = [
+        "## Training engine (`make bench-train`)",
+        "",
+        f"Machine: {machine()}. Command: `.venv/bin/python -m benchmarks.bench_train "
+        f"--out {args.out}`.",
+        f"Env `{args.env}`, horizon 200, DDPG 2x64 MLPs, batch 128, one update per env step "
+        "with the actor's gradient through the QP shield; `dsrl` adds the end-of-episode "
+        "omega ascent (a `jax.grad` through a shielded rollout). Steps/s are the total over "
+        "all seeds of one jitted chunk of 2 episodes after warm-up; compile time is "
+        "`lower().compile()` of that chunk.",
+        "",
+        "| shield | seeds | env steps/s (total) | steps/s per seed | compile (s) |",
+        "|---|---:|---:|---:|---:|",
+    ]
+    for r in rows:
+        lines.append(f"| {r['shield']} | {r['seeds']} | {r['steps_per_s']:.0f} | "
+                     f"{r['steps_per_s'] / r['seeds']:.0f} | {r['compile_s']:.1f} |")
+    write_section(Path(args.out), "\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,261 @@
+"""Host-side training driver: chunks, progress, checkpoints, run folders.
+
+Everything here runs between compiled chunks of ``train.make_train_fns``: the
+jitted code never sees files, clocks or progress bars. A run folder holds
+``config.json``, ``metrics.csv`` (per episode per seed), ``summary.json``,
+``checkpoint/`` (the last good state) and ``learning_curve.png``.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import shutil
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import serialization
+
+from dsrl_jax import train
+from dsrl_jax.configs import Config
+
+CHECKPOINT = "checkpoint"
+
+
+class RunError(RuntimeError):
+    """A run cannot start or continue (bad folder, missing checkpoint...)."""
+
+
+class TrainingDiverged(RuntimeError):
+    """A loss or parameter became non-finite; the last good checkpoint is kept."""
+
+
+def seed_keys(base_seed: int, seeds: int) -> jax.Array:
+    """One independent key per seed (every seed starts from different weights)."""
+    return jax.random.split(jax.random.PRNGKey(base_seed), seeds)
+
+
+def _shard_over_seeds(tree, seeds: int):
+    """Put the seed axis across devices when there are several (else a no-op)."""
+    devices = jax.devices()
+    if len(devices) < 2 or seeds % len(devices):
+        return tree
+    mesh = jax.sharding.Mesh(np.array(devices), ("seed",))
+    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("seed"))
+    return jax.device_put(tree, sharding)
+
+
+def _save_checkpoint(run_dir: Path, state, episodes_done: int, elapsed: float) -> None:
+    tmp = run_dir / (CHECKPOINT + ".tmp")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    (tmp / "state.msgpack").write_bytes(serialization.to_bytes(jax.device_get(state)))
+    (tmp / "meta.json").write_text(json.dumps({"episodes_done": episodes_done,
+                                               "train_seconds": elapsed}))
+    final = run_dir / CHECKPOINT
+    if final.exists():
+        shutil.rmtree(final)
+    os.replace(tmp, final)  # atomic: a crash leaves the old or the new checkpoint
+
+
+def load_checkpoint(run_dir: Path, template):
+    """The saved state (shaped like ``template``) and its metadata."""
+    ckpt = Path(run_dir) / CHECKPOINT
+    if not (ckpt / "state.msgpack").exists():
+        raise RunError(f"{run_dir} has no checkpoint ({ckpt}/state.msgpack is missing)")
+    state = serialization.from_bytes(template, (ckpt / "state.msgpack").read_bytes())
+    meta = json.loads((ckpt / "meta.json").read_text())
+    return state, meta
+
+
+METRIC_COLUMNS = ("return", "min_h", "violations", "success", "eval_return", "eval_min_h",
+                  "eval_violation_rate", "eval_success_rate", "omega_dist", "omega_loss",
+                  "intervention", "infeasible", "critic_loss", "actor_loss")
+
+
+def _metric_rows(metrics, first_episode: int, steps_per_s: float):
+    m = {k: np.asarray(v) for k, v in metrics.items()}
+    seeds, episodes = m["return"].shape
+    for e in range(episodes):
+        for s in range(seeds):
+            row = {"episode": first_episode + e, "seed": s}
+            row.update({c: float(m[c][s, e]) for c in METRIC_COLUMNS})
+            row.update({f"omega_{i}": float(v) for i, v in enumerate(m["omega"][s, e])})
+            row["steps_per_s"] = steps_per_s
+            yield row
+
+
+def read_metrics(run_dir) -> list[dict[str, float]]:
+    with open(Path(run_dir) / "metrics.csv") as fh:
+        return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(fh)]
+
+
+def _prepare_folder(run_dir: Path, config: Config, resume: bool, force: bool) -> Config:
+    if resume:
+        if not (run_dir / "config.json").exists():
+            raise RunError(f"cannot resume: {run_dir} is not a run folder (no config.json)")
+        saved = Config.from_dict(json.loads((run_dir / "config.json").read_text()))
+        if not (run_dir / CHECKPOINT / "state.msgpack").exists():
+            raise RunError(f"cannot resume: {run_dir} has no checkpoint")
+        return saved
+    if run_dir.exists() and any(run_dir.iterdir()):
+        if not force:
+            raise RunError(f"{run_dir} exists; pass --resume to continue it or --force to "
+                           "overwrite it")
+        shutil.rmtree(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "config.json").write_text(config.to_json())
+    return config
+
+
+def run(config: Config, run_dir, seeds: int = 3, base_seed: int = 0, resume: bool = False,
+        force: bool = False, progress: bool = True, log=print) -> dict:
+    """Train ``seeds`` independent learners, checkpointing after every chunk.
+
+    Returns the summary dict (also written to ``summary.json``). Ctrl-C stops
+    after writing the last completed chunk's checkpoint; ``resume=True``
+    continues to exactly the parameters an uninterrupted run reaches.
+    """
+    run_dir = Path(run_dir)
+    config = _prepare_folder(run_dir, config, resume, force)
+    meta_path = run_dir / "run.json"
+    if resume:
+        meta = json.loads(meta_path.read_text())
+        seeds, base_seed = meta["seeds"], meta["base_seed"]
+    else:
+        meta_path.write_text(json.dumps({"seeds": seeds, "base_seed": base_seed}))
+    fns = train.make_train_fns(config)
+    init = jax.jit(jax.vmap(fns.init))
+    chunk_fn = jax.jit(jax.vmap(fns.run_chunk, in_axes=(0, None, None)), static_argnums=2)
+    state = init(seed_keys(base_seed, seeds))
+    done, elapsed = 0, 0.0
+    if resume:
+        state, ck = load_checkpoint(run_dir, jax.device_get(state))
+        done, elapsed = ck["episodes_done"], ck["train_seconds"]
+        _truncate_metrics(run_dir, done)
+    state = _shard_over_seeds(state, seeds)
+
+    compiled, compile_seconds = {}, 0.0
+
+    def executable(length: int):
+        nonlocal compile_seconds
+        if length not in compiled:
+            t = time.perf_counter()
+            compiled[length] = chunk_fn.lower(state, jnp.int32(0), length).compile()
+            compile_seconds += time.perf_counter() - t
+        return compiled[length]
+
+    bar = _progress(config.episodes, done, progress)
+    steps_per_s = 0.0
+    try:
+        while done < config.episodes:
+            length = min(config.chunk_episodes, config.episodes - done)
+            fn = executable(length)
+            t = time.perf_counter()
+            new_state, metrics = fn(state, jnp.int32(done))
+            metrics = jax.device_get(metrics)
+            dt = time.perf_counter() - t
+            _check_finite(metrics, done)
+            state, elapsed = new_state, elapsed + dt
+            steps_per_s = seeds * length * fns.env.horizon / dt
+            _append_metrics(run_dir, _metric_rows(metrics, done, steps_per_s))
+            done += length
+            _save_checkpoint(run_dir, state, done, elapsed)
+            bar.update(length)
+            bar.set_postfix_str(_postfix(metrics, steps_per_s))
+    except KeyboardInterrupt:
+        bar.close()
+        log(f"interrupted: checkpoint after episode {done} kept in {run_dir}; continue with "
+            f"--resume {run_dir}")
+        raise
+    bar.close()
+    summary = summarise(run_dir, config, seeds, compile_seconds, elapsed)
+    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    try:
+        from dsrl_jax.plots import learning_curve
+
+        learning_curve(run_dir)
+    except Exception as exc:  # plotting must never lose a finished run
+        log(f"warning: learning curve not drawn: {exc}")
+    return summary
+
+
+def _progress(total: int, initial: int, enabled: bool):
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, initial=initial, unit="ep", disable=not enabled, dynamic_ncols=True)
+
+
+def _postfix(metrics, steps_per_s: float) -> str:
+    ret = float(np.mean(metrics["eval_return"][:, -1]))
+    succ = float(np.mean(metrics["eval_success_rate"][:, -1]))
+    viol = int(np.sum(metrics["violations"][:, -1]))
+    return f"return {ret:.1f} success {succ:.2f} violations {viol} {steps_per_s:.0f} steps/s"
+
+
+def _check_finite(metrics, first_episode: int) -> None:
+    finite = np.asarray(metrics["finite"])
+    if not finite.all():
+        seed, ep = np.argwhere(~finite)[0]
+        raise TrainingDiverged(
+            f"non-finite loss or parameter in seed {seed} at episode {first_episode + ep}; "
+            f"the last good checkpoint (after episode {first_episode}) is kept"
+        )
+
+
+def _append_metrics(run_dir: Path, rows) -> None:
+    rows = list(rows)
+    path = run_dir / "metrics.csv"
+    new = not path.exists()
+    with open(path, "a", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        if new:
+            writer.writeheader()
+        writer.writerows(rows)
+
+
+def _truncate_metrics(run_dir: Path, episodes_done: int) -> None:
+    """Drop rows past the checkpoint (written by a chunk that was not saved)."""
+    path = run_dir / "metrics.csv"
+    if not path.exists():
+        return
+    with open(path) as fh:
+        rows = list(csv.DictReader(fh))
+    keep = [r for r in rows if int(float(r["episode"])) < episodes_done]
+    with open(path, "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(rows[0]) if rows else [])
+        writer.writeheader()
+        writer.writerows(keep)
+
+
+def summarise(run_dir, config: Config, seeds: int, compile_seconds: float,
+              train_seconds: float) -> dict:
+    """Final-window figures over the last 10% of episodes (at least 5)."""
+    rows = read_metrics(run_dir)
+    last = max(r["episode"] for r in rows)
+    window = max(5, config.episodes // 10)
+    tail = [r for r in rows if r["episode"] > last - window]
+
+    def per_seed(col):
+        return [float(np.mean([r[col] for r in tail if r["seed"] == s])) for s in range(seeds)]
+
+    out = {"env": config.env, "shield": config.shield, "seeds": seeds,
+           "episodes": config.episodes, "final_window": window}
+    for col, name in [("eval_return", "return"), ("eval_success_rate", "success_rate"),
+                      ("eval_violation_rate", "violation_rate"), ("return", "train_return"),
+                      ("violations", "train_violations_per_episode")]:
+        vals = per_seed(col)
+        out[name] = {"mean": float(np.mean(vals)), "std": float(np.std(vals)), "per_seed": vals}
+    out["train_violation_steps_total"] = float(sum(r["violations"] for r in rows))
+    out["steps_per_s"] = float(rows[-1]["steps_per_s"])
+    out["compile_seconds"] = compile_seconds
+    out["train_seconds"] = train_seconds
+    n = config.make_env().state_size
+    out["omega_final"] = [[r[f"omega_{i}"] for i in range(n)]
+                          for r in rows if r["episode"] == last]
+    return out

@@ -1,0 +1,198 @@
+"""The training engine: determinism, seeds, no retracing, scan vs Python loop,
+resume, divergence, sharding, and the CLI's handling of bad input."""
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dsrl_jax import cli, configs, runner, train
+from dsrl_jax import shield as shield_lib
+
+
+def tiny(shield="nominal", episodes=4, **kw):
+    cfg = configs.get("dubins1").override(
+        shield=shield, episodes=episodes, chunk_episodes=2, warmup_steps=30,
+        buffer_capacity=500, **{"env.horizon": 20, "ddpg.batch_size": 16,
+                                "ddpg.actor_hidden": (16,), "ddpg.critic_hidden": (16,)})
+    return cfg.override(**kw) if kw else cfg
+
+
+@pytest.fixture(scope="module")
+def sweep_result():
+    cfg = tiny()
+    fn = jax.jit(jax.vmap(train.make_train(cfg)))
+    keys = runner.seed_keys(0, 2)
+    return cfg, fn, keys, fn(keys)
+
+
+def test_same_key_same_numbers_bitwise(sweep_result):
+    _, fn, keys, (state, metrics) = sweep_result
+    state2, metrics2 = fn(keys)
+    for a, b in zip(jax.tree.leaves((state, metrics)), jax.tree.leaves((state2, metrics2)),
+                    strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_seeds_differ_in_weights_and_exploration(sweep_result):
+    cfg, _, keys, (state, metrics) = sweep_result
+    fns = train.make_train_fns(cfg)
+    init = jax.vmap(fns.init)(keys)
+    kernels = [k for k in jax.tree.leaves(init.learner.actor_params) if k.ndim == 3]
+    assert kernels and all(not np.allclose(k[0], k[1]) for k in kernels)
+    assert not np.allclose(metrics["return"][0], metrics["return"][1])
+    actions = state.buffer.data.action
+    assert not np.allclose(actions[0, :20], actions[1, :20])
+
+
+def test_metrics_shapes_and_finite(sweep_result):
+    cfg, _, _, (state, metrics) = sweep_result
+    assert metrics["return"].shape == (2, cfg.episodes)
+    assert metrics["omega"].shape == (2, cfg.episodes, 3)
+    assert np.all(metrics["finite"])
+    assert int(state.buffer.size[0]) == cfg.episodes * cfg.env_config.horizon
+
+
+def test_no_retracing_between_chunks():
+    cfg = tiny()
+    fns = train.make_train_fns(cfg)
+    traces = []
+
+    def chunk(state, first):
+        traces.append(1)
+        return fns.run_chunk(state, first, 2)
+
+    run = jax.jit(jax.vmap(chunk, in_axes=(0, None)))
+    state = jax.vmap(fns.init)(runner.seed_keys(1, 2))
+    for first in (0, 2, 4):
+        state, _ = run(state, jnp.int32(first))
+    assert len(traces) == 1
+
+
+def test_scan_episode_matches_python_loop():
+    """During warm-up the episode is uniform actions -> shield -> env.step."""
+    cfg = tiny(episodes=1, warmup_steps=40)
+    fns = train.make_train_fns(cfg)
+    env = fns.env
+    state0 = fns.init(jax.random.PRNGKey(3))
+    state1, _ = jax.jit(lambda s: fns.run_chunk(s, 0, 1))(state0)
+
+    _, k_reset, k_steps, _, _ = jax.random.split(state0.key, 5)
+    es = env.reset(k_reset)
+    omega0 = es.info["disturbance"]
+    lo, hi = env.action_low, env.action_high
+    for t, k in enumerate(jax.random.split(k_steps, env.horizon)):
+        _, k_rand, _ = jax.random.split(k, 3)
+        a = jax.random.uniform(k_rand, (3,), minval=lo, maxval=hi)
+        a_r, _ = shield_lib.rectify(a, es.pipeline_state, state0.omega, env, fns.shield_params)
+        nxt = env.step(es, a_r)
+        stored = jax.tree.map(lambda leaf, t=t: leaf[t], state1.buffer.data)
+        np.testing.assert_allclose(stored.x, es.pipeline_state, rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(stored.action, a, rtol=1e-6)
+        np.testing.assert_allclose(stored.action_rect, a_r, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(stored.reward, nxt.reward, rtol=1e-5)
+        np.testing.assert_allclose(stored.next_x, nxt.pipeline_state, rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(stored.omega0, omega0)
+        es = nxt
+
+
+def test_resume_reproduces_uninterrupted_run(tmp_path, monkeypatch):
+    cfg = tiny(episodes=4)
+    full = tmp_path / "full"
+    runner.run(cfg, full, seeds=2, progress=False)
+
+    cut = tmp_path / "cut"
+    real_save = runner._save_checkpoint
+    calls = []
+
+    def save_then_interrupt(*args, **kw):
+        real_save(*args, **kw)
+        calls.append(1)
+        if len(calls) == 1:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(runner, "_save_checkpoint", save_then_interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        runner.run(cfg, cut, seeds=2, progress=False, log=lambda *_: None)
+    meta = json.loads((cut / "checkpoint" / "meta.json").read_text())
+    assert meta["episodes_done"] == 2
+    monkeypatch.setattr(runner, "_save_checkpoint", real_save)
+    runner.run(None, cut, resume=True, progress=False)
+
+    a = (full / "checkpoint" / "state.msgpack").read_bytes()
+    b = (cut / "checkpoint" / "state.msgpack").read_bytes()
+    assert a == b
+    cols = [c for c in runner.METRIC_COLUMNS]
+    ra, rb = runner.read_metrics(full), runner.read_metrics(cut)
+    assert [[r[c] for c in cols] for r in ra] == [[r[c] for c in cols] for r in rb]
+    for name in ("config.json", "summary.json", "learning_curve.png", "metrics.csv"):
+        assert (cut / name).exists()
+
+
+def test_existing_folder_refused_unless_forced(tmp_path):
+    (tmp_path / "x").mkdir()
+    (tmp_path / "x" / "file").write_text("keep")
+    with pytest.raises(runner.RunError, match="--resume"):
+        runner.run(tiny(), tmp_path / "x", seeds=1, progress=False)
+    with pytest.raises(runner.RunError, match="no config.json"):
+        runner.run(None, tmp_path / "x", resume=True, progress=False)
+
+
+def test_divergence_stops_with_seed_and_episode(tmp_path):
+    cfg = tiny(episodes=4)
+    cfg = dataclasses.replace(cfg, ddpg=dataclasses.replace(cfg.ddpg, critic_lr=1e30,
+                                                            actor_lr=1e30))
+    with pytest.raises(runner.TrainingDiverged, match=r"seed \d+ at episode \d+"):
+        runner.run(cfg, tmp_path / "nan", seeds=2, progress=False)
+
+
+def test_sharded_seeds_match_one_device(tmp_path):
+    script = textwrap.dedent(f"""
+        import json, sys, jax, numpy as np
+        sys.path.insert(0, {os.getcwd()!r})
+        from tests.test_train import tiny
+        from dsrl_jax import runner
+        s = runner.run(tiny(episodes=2), sys.argv[1], seeds=4, progress=False)
+        print(json.dumps({{"devices": jax.device_count(), "ret": s["train_return"]["per_seed"]}}))
+    """)
+    out = {}
+    for devices in (1, 4):
+        env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
+        res = subprocess.run([sys.executable, "-c", script, str(tmp_path / f"d{devices}")],
+                             env=env, capture_output=True, text=True, check=True)
+        out[devices] = json.loads(res.stdout.strip().splitlines()[-1])
+    assert out[4]["devices"] == 4 and out[1]["devices"] == 1
+    np.testing.assert_allclose(out[1]["ret"], out[4]["ret"], rtol=1e-5)
+
+
+# ---------------------------------------------------------------- CLI bad input
+@pytest.mark.parametrize(
+    "argv, match",
+    [
+        (["train", "--env", "cartpole"], "valid: dubins1, dubins2, quad, quad2"),
+        (["train", "--shield", "magic"], "valid: none, nominal, dsrl, robust"),
+        (["train", "--set", "ddpg.actor_lr=-1"], "actor_lr"),
+        (["train", "--set", "nonsense=3"], "unknown config field"),
+        (["train", "--set", "episodes"], "field=value"),
+        (["train", "--set", "env.dt=0"], "dt must be"),
+        (["train", "--set", "omega_lr=-0.1"], "omega_lr"),
+    ],
+)
+def test_cli_bad_input_exits_2_with_one_line(argv, match, capsys):
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and match in err
+
+
+def test_cli_refuses_existing_out(tmp_path, capsys):
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "x").write_text("")
+    assert cli.main(["train", "--out", str(tmp_path / "run"), "--episodes", "2"]) == 2
+    assert "--force" in capsys.readouterr().err
