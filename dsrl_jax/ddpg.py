@@ -37,9 +37,10 @@ class Actor(nn.Module):
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> jax.Array:
-        low = jnp.asarray(self.action_low, obs.dtype)
-        high = jnp.asarray(self.action_high, obs.dtype)
-        z = obs
+        dtype = jnp.result_type(obs.dtype, jnp.float32)  # float even for int obs
+        low = jnp.asarray(self.action_low, dtype)
+        high = jnp.asarray(self.action_high, dtype)
+        z = obs.astype(dtype)
         for width in self.hidden:
             z = nn.relu(nn.Dense(width)(z))
         # Small last layer: the initial policy sits mid-range, unsaturated.
