@@ -164,7 +164,11 @@ def field_type(config: Config, dotted: str):
 
 # Tuned per env: see docs/method.md for how these were chosen.
 _DEFAULTS: dict[str, dict[str, Any]] = {
-    "dubins1": {},
+    "dubins1": {
+        "episodes": 200,
+        "env": {"goal_tolerance": 0.3, "distance_power": 1.0},
+        "ddpg": {"noise_std": 0.2, "grad_clip_norm": 10.0, "actor_lr": 3e-4},
+    },
     "dubins2": {},
     "quad": {},
     "quad2": {},
