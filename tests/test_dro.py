@@ -1,0 +1,89 @@
+"""The ambiguity ball: eq. proj, the ascent step, the radius estimate, robust rows."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from dsrl_jax import cbf, dro, envs
+
+vec = st.lists(st.floats(-10, 10), min_size=3, max_size=3)
+
+
+@settings(max_examples=60, deadline=None)
+@given(vec, vec, st.floats(0.01, 5.0))
+def test_project_ball_is_eq_proj_and_stays_inside(w, c, rho):
+    w, c = np.array(w), np.array(c)
+    got = np.asarray(dro.project_ball(jnp.asarray(w), jnp.asarray(c), rho))
+    expected = c + rho * (w - c) / max(rho, np.linalg.norm(w - c))  # eq. proj
+    np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-5)
+    assert np.linalg.norm(got - c) <= rho * (1 + 1e-5) + 1e-6 * (1 + np.abs(c).max())  # f32
+
+
+@settings(max_examples=40, deadline=None)
+@given(vec, vec, st.floats(0.01, 2.0), st.floats(0.001, 3.0))
+def test_ascent_never_leaves_the_ball(w, g, rho, lr):
+    c = jnp.zeros(3)
+    w0 = dro.project_ball(jnp.asarray(w), c, rho)
+    for normalize in (True, False):
+        w1 = dro.ascent_step(w0, jnp.asarray(g), c, rho, lr, normalize)
+        assert float(jnp.linalg.norm(w1 - c)) <= rho * (1 + 1e-5)
+
+
+def test_project_ball_gradient_finite_at_centre():
+    g = jax.jacfwd(lambda w: dro.project_ball(w, jnp.zeros(3), 0.5))(jnp.zeros(3))
+    np.testing.assert_allclose(g, np.eye(3))
+
+
+def test_sample_in_ball_respects_dims():
+    keys = jax.random.split(jax.random.PRNGKey(0), 500)
+    pts = jax.vmap(lambda k: dro.sample_in_ball(k, jnp.zeros(3), 0.4, dims=(0, 1)))(keys)
+    assert np.all(np.linalg.norm(pts, axis=1) <= 0.4 + 1e-6)
+    np.testing.assert_array_equal(pts[:, 2], 0.0)
+    assert np.linalg.norm(pts, axis=1).max() > 0.38
+
+
+def test_radius_estimate_solves_its_defining_equation():
+    std = jnp.full(3, 0.03)
+    r = float(dro.radius_estimate(jax.random.PRNGKey(0), 0.35, std))
+    rng = np.random.default_rng(1)
+    eps = rng.normal(size=(200_000, 3)) * 0.03
+    e = rng.normal(size=(200_000, 3))
+    e /= np.linalg.norm(e, axis=1, keepdims=True)
+    assert abs(np.mean(np.linalg.norm(r * e - eps, axis=1)) - 0.35) < 2e-3
+    assert 0.3 < r < 0.35  # below rho: the prior's own spread uses part of it
+    assert float(dro.radius_estimate(jax.random.PRNGKey(0), 0.01, std)) == 0.0
+
+
+def test_robust_rows_equal_brute_force_minimum_for_degree_one():
+    env = envs.make("dubins1")
+    rng = np.random.default_rng(0)
+    rho = 0.3
+    for _ in range(5):
+        x = jnp.asarray(rng.uniform(-0.5, 3.0, size=3), jnp.float32)
+        centre = jnp.asarray(rng.normal(scale=0.05, size=3), jnp.float32)
+        A, b = dro.robust_rows(env, x, centre, 1.0, rho)
+        # brute force over the sphere (an affine function's minimum over the
+        # ball lies on it) plus interior points
+        d = rng.normal(size=(200_000, 3))
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        d[::2] *= rng.uniform(0, 1, size=(100_000, 1)) ** (1 / 3)
+        ws = centre + rho * jnp.asarray(d, jnp.float32)
+        bs = jax.vmap(lambda w, x=x: cbf.constraint_rows(env, x, w, 1.0)[1])(ws)
+        assert float(b[0]) <= float(bs.min()) + 1e-5  # a lower bound ...
+        assert float(bs.min()) - float(b[0]) < 1e-3 * (1 + abs(float(b[0])))  # ... and tight
+        np.testing.assert_allclose(A, cbf.constraint_rows(env, x, centre, 1.0)[0])
+
+
+def test_robust_rows_degree_two_is_a_lower_bound():
+    env = envs.make("dubins2")
+    x = jnp.array([1.0, 0.8, 0.2, 0.5, 0.4, 0.0])
+    centre, rho = jnp.zeros(6), 0.3
+    _, b = dro.robust_rows(env, x, centre, (1.0, 1.0), rho)
+    rng = np.random.default_rng(2)
+    d = rng.normal(size=(5000, 6))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    bs = jax.vmap(lambda w: cbf.constraint_rows(env, x, w, (1.0, 1.0))[1])(
+        jnp.asarray(rho * d, jnp.float32))
+    assert float(b[0]) <= float(bs.min()) + 1e-4
