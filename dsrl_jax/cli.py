@@ -1,4 +1,4 @@
-"""Command line: ``python -m dsrl_jax {train,sweep} ...``.
+"""Command line: ``python -m dsrl_jax {train,sweep,evaluate,compare} ...``.
 
 Bad input (unknown env or shield, an invalid override, an existing output
 folder) ends with exit code 2 and one line saying what is valid; no traceback.
@@ -82,6 +82,41 @@ def _train(args) -> int:
     return 0
 
 
+def _evaluate(args) -> int:
+    from dsrl_jax import evaluate, runner
+
+    shifts = evaluate.SHIFTS if args.shift == "all" else (args.shift,)
+    if args.shift != "all" and args.shift not in evaluate.SHIFTS:
+        raise UsageError(f"unknown shift {args.shift!r}; valid: {', '.join(evaluate.SHIFTS)}, all")
+    if args.episodes < 1:
+        raise UsageError(f"--episodes must be >= 1, got {args.episodes}")
+    for shift in shifts:
+        try:
+            res = evaluate.evaluate_run(args.run, shift, args.episodes)
+        except (runner.RunError, FileNotFoundError) as exc:
+            raise UsageError(str(exc).splitlines()[0]) from None
+        a = res["across_seeds"]
+        print(f"{args.run} {shift}: violation rate {a['violation_rate']['mean']:.3f} "
+              f"success {a['success_rate']['mean']:.2f} min h {res['pooled']['min_h']:.3f} "
+              f"return {a['mean_return']['mean']:.1f}")
+    return 0
+
+
+def _compare(args) -> int:
+    from dsrl_jax import compare, runner
+
+    config = build_config(args.env, None, args.episodes, args.set)
+    try:
+        res = compare.compare(config, args.out, seeds=args.seeds, episodes_eval=args.eval_episodes,
+                              force=args.force, progress=not args.quiet)
+    except runner.RunError as exc:
+        raise UsageError(str(exc)) from None
+    except KeyboardInterrupt:
+        return 130
+    print(compare.markdown_table(res))
+    return 0
+
+
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m dsrl_jax", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -100,6 +135,21 @@ def parser() -> argparse.ArgumentParser:
         t.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
                        help="config overrides, e.g. ddpg.actor_lr=3e-4 env.dt=0.02")
         t.set_defaults(func=_train)
+    e = sub.add_parser("evaluate", help="evaluate a run folder under a distribution shift")
+    e.add_argument("--run", required=True, help="run folder")
+    e.add_argument("--shift", default="all", help="nominal, adversarial, random, beyond or all")
+    e.add_argument("--episodes", type=int, default=32, help="episodes per seed (and direction)")
+    e.set_defaults(func=_evaluate)
+    c = sub.add_parser("compare", help="train all shield modes and evaluate under all shifts")
+    c.add_argument("--env", default="dubins1")
+    c.add_argument("--seeds", type=int, default=5)
+    c.add_argument("--episodes", type=int, default=None, help="training episodes")
+    c.add_argument("--eval-episodes", type=int, default=32)
+    c.add_argument("--out", required=True)
+    c.add_argument("--force", action="store_true", help="retrain modes that already finished")
+    c.add_argument("--quiet", action="store_true")
+    c.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE")
+    c.set_defaults(func=_compare)
     return p
 
 

@@ -50,6 +50,21 @@ class TrainFns(NamedTuple):
     shield_params: shield_lib.ShieldParams
 
 
+def omega_loss(env, policy_fn, params, gamma, omega, x0s, omega0s, horizon=None):
+    """Paper eq. loss averaged over prior samples: ``-mean_i sum_k gamma^k R_k``.
+
+    ``omega`` is the shield's parameter only; the true dynamics of rollout i
+    use ``omega0s[i]`` from ``x0s[i]``. Differentiable in ``omega`` through
+    the rollout scan, the QP's implicit gradient and RK4 (eq. chainerulegradient).
+    """
+
+    def one(x0, w0):
+        traj = rollout.rollout(env, policy_fn, x0, w0, omega, params, horizon)
+        return -rollout.discounted_return(traj.rewards, gamma)
+
+    return jnp.mean(jax.vmap(one)(x0s, omega0s))
+
+
 def _example_transition(env) -> Transition:
     n, m, o = env.state_size, env.action_size, env.observation_size
     z = jnp.zeros
@@ -79,21 +94,15 @@ def make_train_fns(config: Config) -> TrainFns:
     def actor_fn(learner):
         return lambda obs: ddpg.act(learner, dcfg, obs)
 
-    def omega_loss(omega, learner, x0s, omega0s):
-        """Paper eq. loss, averaged over prior samples; omega parametrises the shield."""
-
-        def one(x0, w0):
-            traj = rollout.rollout(env, actor_fn(learner), x0, w0, omega, params)
-            return -rollout.discounted_return(traj.rewards, dcfg.gamma)
-
-        return jnp.mean(jax.vmap(one)(x0s, omega0s))
+    def omega_loss_of(omega, learner, x0s, omega0s):
+        return omega_loss(env, actor_fn(learner), params, dcfg.gamma, omega, x0s, omega0s)
 
     def ascend(omega, learner, buffer, key):
         def body(omega, k):
             k_x, k_w = jax.random.split(k)
             x0s = jax.vmap(env.sample_initial_state)(jax.random.split(k_x, config.omega_samples))
             omega0s = buffer_sample(buffer, k_w, config.omega_samples).omega0
-            loss, grad = jax.value_and_grad(omega_loss)(omega, learner, x0s, omega0s)
+            loss, grad = jax.value_and_grad(omega_loss_of)(omega, learner, x0s, omega0s)
             new = dro.ascent_step(omega, grad, center, radius, config.omega_lr,
                                   config.omega_normalize)
             return new, loss

@@ -1,0 +1,57 @@
+"""Train every shield mode on the same seeds and evaluate all under every shift."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from dsrl_jax import evaluate, runner
+from dsrl_jax.configs import Config
+from dsrl_jax.shield import MODES
+
+
+def compare(config: Config, out_dir, seeds: int = 5, modes=MODES, episodes_eval: int = 32,
+            force: bool = False, progress: bool = True, log=print) -> dict:
+    """One run folder per mode in ``out_dir``; writes comparison.json and .md.
+
+    A mode whose folder already holds a finished run (summary.json) is not
+    retrained unless ``force``, so an interrupted comparison continues.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    results = {"env": config.env, "seeds": seeds, "episodes": config.episodes,
+               "rho": config.env_config.shift_size, "modes": {}}
+    for mode in modes:
+        run_dir = out_dir / mode
+        mode_config = config.override(shield=mode)
+        if force or not (run_dir / "summary.json").exists():
+            resume = (run_dir / "checkpoint").exists() and not force
+            log(f"[{mode}] training {seeds} seeds x {config.episodes} episodes -> {run_dir}")
+            runner.run(None if resume else mode_config, run_dir, seeds=seeds, resume=resume,
+                       force=force, progress=progress)
+        summary = json.loads((run_dir / "summary.json").read_text())
+        evals = {}
+        for shift in evaluate.SHIFTS:
+            log(f"[{mode}] evaluating under {shift} shift")
+            evals[shift] = evaluate.evaluate_run(run_dir, shift, episodes_eval)
+        results["modes"][mode] = {"train": summary, "eval": evals}
+    (out_dir / "comparison.json").write_text(json.dumps(results, indent=2))
+    (out_dir / "comparison.md").write_text(markdown_table(results))
+    return results
+
+
+def markdown_table(results: dict) -> str:
+    """env x mode x shift table: violation rate, min h, success rate, return (seed spread)."""
+    lines = [f"Env `{results['env']}`, {results['seeds']} seeds, shift size rho = "
+             f"{results['rho']:g} (beyond: 2 rho). Mean ± std over seeds.", "",
+             "| shield | shift | violation rate | min h | success rate | return |",
+             "|---|---|---|---|---|---|"]
+    for mode, res in results["modes"].items():
+        for shift, ev in res["eval"].items():
+            a = ev["across_seeds"]
+            lines.append(
+                f"| {mode} | {shift} | {a['violation_rate']['mean']:.2f} ± "
+                f"{a['violation_rate']['std']:.2f} | {ev['pooled']['min_h']:.3f} | "
+                f"{a['success_rate']['mean']:.2f} ± {a['success_rate']['std']:.2f} | "
+                f"{a['mean_return']['mean']:.1f} ± {a['mean_return']['std']:.1f} |")
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,170 @@
+"""Evaluation under distribution shift (DESIGN.md section 5).
+
+Every episode is a deterministic shielded rollout (``rollout.rollout``) from a
+fresh initial state, under a disturbance drawn from the prior p0 whose mean is
+moved by a shift:
+
+- ``nominal``: no shift (p0 itself).
+- ``adversarial``: the mean moved by rho in the worst (per seed) of at least
+  16 directions spanning the env's ``shift_dims`` (a ring for two components,
+  a Fibonacci sphere for three, random unit vectors beyond).
+- ``random``: moved by rho in a random direction, drawn per episode.
+- ``beyond``: the adversarial protocol at 2 rho (stress).
+
+"Worst" ranks directions by violation rate, then by the lowest barrier value.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dsrl_jax import rollout
+
+SHIFTS = ("nominal", "adversarial", "random", "beyond")
+
+
+def shift_directions(state_size: int, dims: tuple[int, ...], count: int = 16) -> jax.Array:
+    """``count`` unit vectors (count, n) spanning the components ``dims``."""
+    if count < 1:
+        raise ValueError(f"need at least one direction, got {count}")
+    d = len(dims)
+    if d == 1:
+        local = np.array([[1.0], [-1.0]])
+    elif d == 2:
+        ang = 2 * np.pi * np.arange(count) / count
+        local = np.stack([np.cos(ang), np.sin(ang)], axis=1)
+    elif d == 3:  # Fibonacci sphere: near-uniform, deterministic
+        i = np.arange(count) + 0.5
+        z = 1 - 2 * i / count
+        phi = np.pi * (1 + 5**0.5) * i
+        r = np.sqrt(1 - z**2)
+        local = np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+    else:
+        local = np.random.default_rng(0).normal(size=(count, d))
+        local /= np.linalg.norm(local, axis=1, keepdims=True)
+    out = np.zeros((local.shape[0], state_size))
+    out[:, list(dims)] = local
+    return jnp.asarray(out, jnp.float32)
+
+
+def _episode_metrics(env, policy_fn, omega_hat, params, x0, w):
+    traj = rollout.rollout(env, policy_fn, x0, w, omega_hat, params)
+    h_min = jnp.min(traj.barriers)
+    success = env.goal_distance(traj.states[-1]) <= env.config.goal_tolerance
+    return {"violation": h_min < 0, "min_h": h_min, "success": success,
+            "return": jnp.sum(traj.rewards)}
+
+
+def _episode_fn(policy):
+    """A jitted ``(learner, omega_hat, shifts, keys) -> metrics``, cached per policy."""
+    cached = getattr(policy, "_eval_episode_fn", None)
+    if cached is not None:
+        return cached
+    from dsrl_jax import ddpg
+
+    env = policy.env
+
+    def one(learner, omega_hat, shift, k):
+        policy_fn = lambda obs: ddpg.act(learner, policy.config.ddpg, obs)  # noqa: E731
+        s0 = env.reset(k)
+        return _episode_metrics(env, policy_fn, omega_hat, policy.shield_params,
+                                s0.pipeline_state, s0.info["disturbance"] + shift)
+
+    fn = jax.jit(jax.vmap(one, in_axes=(None, None, 0, 0)))
+    policy._eval_episode_fn = fn
+    return fn
+
+
+def _rollouts(policy, seed: int, shifts: jax.Array, keys: jax.Array):
+    """Metrics (len(shifts),) of one episode per (shift vector, key)."""
+    return _episode_fn(policy)(policy.learner(seed), policy.omega[seed], shifts, keys)
+
+
+def _summary(m) -> dict:
+    return {"violation_rate": float(np.mean(m["violation"])), "min_h": float(np.min(m["min_h"])),
+            "success_rate": float(np.mean(m["success"])),
+            "mean_return": float(np.mean(m["return"])), "episodes": int(np.size(m["return"]))}
+
+
+def evaluate(policy, shift: str, episodes: int = 32, key=None, directions: int = 16) -> dict:
+    """Evaluate every seed of a ``LoadedPolicy`` under one shift protocol.
+
+    Args:
+        policy: from ``dsrl_jax.load_policy``.
+        shift: one of ``SHIFTS``.
+        episodes: episodes per seed (per direction for adversarial/beyond).
+        key: PRNG key (default ``PRNGKey(1234)``: the same draws for every
+            policy, so modes are compared on identical episodes).
+        directions: number of candidate directions (>= 16 by protocol).
+
+    Returns:
+        ``{"shift", "size", "per_seed": [...], "pooled": {...}, "across_seeds": {...}}``.
+    """
+    if shift not in SHIFTS:
+        raise ValueError(f"unknown shift {shift!r}; valid: {', '.join(SHIFTS)}")
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    env = policy.env
+    key = jax.random.PRNGKey(1234) if key is None else key
+    rho = env.config.shift_size
+    size = {"nominal": 0.0, "adversarial": rho, "random": rho, "beyond": 2 * rho}[shift]
+    n, dims = env.state_size, env.config.shift_dims
+    per_seed, pooled = [], []
+    for seed in range(policy.num_seeds):
+        if shift in ("nominal", "random"):
+            if shift == "nominal":
+                vecs = jnp.zeros((episodes, n))
+            else:
+                raw = jax.random.normal(jax.random.fold_in(key, 7), (episodes, len(dims)))
+                raw = raw / jnp.linalg.norm(raw, axis=1, keepdims=True)
+                vecs = jnp.zeros((episodes, n)).at[:, jnp.asarray(dims)].set(raw)
+            keys = jax.random.split(key, episodes)
+            m = jax.device_get(_rollouts(policy, seed, size * vecs, keys))
+            entry = {"seed": seed, **_summary(m)}
+        else:
+            dirs = shift_directions(n, dims, max(directions, 16))
+            vecs = jnp.repeat(size * dirs, episodes, axis=0)
+            # The same initial states and prior draws for every direction, so
+            # directions are compared on common random numbers.
+            keys = jnp.tile(jax.random.split(key, episodes), (dirs.shape[0], 1))
+            m = jax.device_get(_rollouts(policy, seed, vecs, keys))
+            m = {k: np.asarray(v).reshape(dirs.shape[0], episodes) for k, v in m.items()}
+            rank = [(float(np.mean(m["violation"][i])), -float(np.min(m["min_h"][i])))
+                    for i in range(dirs.shape[0])]
+            worst = max(range(dirs.shape[0]), key=lambda i: rank[i])
+            m = {k: v[worst] for k, v in m.items()}
+            entry = {"seed": seed, "direction": np.asarray(dirs[worst]).tolist(), **_summary(m)}
+        per_seed.append(entry)
+        pooled.append(m)
+    pooled_m = {k: np.concatenate([np.ravel(p[k]) for p in pooled]) for k in pooled[0]}
+    across = {}
+    for name in ("violation_rate", "success_rate", "mean_return", "min_h"):
+        vals = [e[name] for e in per_seed]
+        across[name] = {"mean": float(np.mean(vals)), "std": float(np.std(vals)),
+                        "min": float(np.min(vals)), "max": float(np.max(vals))}
+    return {"shift": shift, "size": size, "rho": rho, "shield": policy.shield,
+            "env": policy.config.env, "per_seed": per_seed, "pooled": _summary(pooled_m),
+            "across_seeds": across}
+
+
+def evaluate_run(run_dir, shift: str, episodes: int = 32) -> dict:
+    """Evaluate a run folder and write ``run_dir/eval-<shift>.json``."""
+    from dsrl_jax.policy import load_policy
+
+    result = evaluate(load_policy(run_dir), shift, episodes)
+    path = Path(run_dir) / f"eval-{shift}.json"
+    path.write_text(json.dumps(result, indent=2))
+    return result
+
+
+def direction_angle(a, b) -> float:
+    """Angle in degrees between two vectors (for reports and tests)."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    c = a @ b / (np.linalg.norm(a) * np.linalg.norm(b))
+    return math.degrees(math.acos(max(-1.0, min(1.0, c))))
