@@ -1,0 +1,96 @@
+"""Evaluation under shift, load_policy, the evaluate/compare CLI's bad input."""
+
+import json
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dsrl_jax import cli, evaluate, load_policy, runner
+from tests.test_train import tiny
+
+
+@pytest.mark.parametrize("dims, count", [((0, 1), 16), ((3, 4, 5), 32), ((0, 1, 2, 3), 20)])
+def test_shift_directions_are_unit_and_span_the_dims(dims, count):
+    d = np.asarray(evaluate.shift_directions(6, dims, count))
+    assert d.shape == (count, 6)
+    np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1.0, rtol=1e-6)
+    other = [i for i in range(6) if i not in dims]
+    np.testing.assert_array_equal(d[:, other], 0.0)
+    assert np.linalg.matrix_rank(d) == len(dims)
+    # Spread out: no half-space of the sub-space is empty of directions.
+    assert np.abs(d.mean(axis=0)).max() < 0.2
+
+
+@pytest.fixture(scope="module")
+def trained_run(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("runs") / "dsrl"
+    runner.run(tiny(shield="dsrl", episodes=4), run_dir, seeds=2, progress=False)
+    return run_dir
+
+
+def test_load_policy_acts_like_the_trained_learner(trained_run):
+    pol = load_policy(trained_run)
+    assert pol.shield == "dsrl" and pol.omega.shape == (2, 3) and pol.num_seeds == 2
+    assert float(jnp.linalg.norm(pol.omega[0])) <= pol.config.ball_radius + 1e-5
+    state = pol.env.reset(jnp.array([0, 7], dtype=jnp.uint32))
+    u = pol.act(state, seed=1)
+    assert u.shape == (3,)
+    assert np.all(u >= pol.env.action_low - 1e-6) and np.all(u <= pol.env.action_high + 1e-6)
+
+
+def test_evaluate_writes_json_for_every_shift(trained_run):
+    for shift in evaluate.SHIFTS:
+        res = evaluate.evaluate_run(trained_run, shift, episodes=4)
+        saved = json.loads((trained_run / f"eval-{shift}.json").read_text())
+        assert saved["shift"] == shift and len(saved["per_seed"]) == 2
+        rho = saved["rho"]
+        assert saved["size"] == {"nominal": 0.0, "adversarial": rho, "random": rho,
+                                 "beyond": 2 * rho}[shift]
+        for key in ("violation_rate", "min_h", "success_rate", "mean_return"):
+            assert key in res["pooled"] and key in res["across_seeds"]
+        if shift in ("adversarial", "beyond"):
+            d = np.asarray(res["per_seed"][0]["direction"])
+            np.testing.assert_allclose(np.linalg.norm(d), 1.0, rtol=1e-5)
+
+
+def test_adversarial_picks_the_worst_direction(trained_run):
+    pol = load_policy(trained_run)
+    res = evaluate.evaluate(pol, "adversarial", episodes=3)
+    import jax
+
+    key = jax.random.PRNGKey(1234)
+    dirs = evaluate.shift_directions(3, pol.env.config.shift_dims, 16)
+    keys = jax.random.split(key, 3)
+    scores = []
+    for d in dirs:
+        m = evaluate._rollouts(pol, 0, jnp.tile(res["rho"] * d, (3, 1)), keys)
+        scores.append((float(np.mean(m["violation"])), -float(np.min(m["min_h"]))))
+    worst = max(range(16), key=lambda i: scores[i])
+    np.testing.assert_allclose(res["per_seed"][0]["direction"], np.asarray(dirs[worst]),
+                               atol=1e-6)
+    assert res["per_seed"][0]["min_h"] == pytest.approx(-scores[worst][1], rel=1e-5)
+
+
+def test_evaluate_bad_input(trained_run, tmp_path, capsys):
+    with pytest.raises(ValueError, match="valid: nominal, adversarial, random, beyond"):
+        evaluate.evaluate(load_policy(trained_run), "sideways")
+    assert cli.main(["evaluate", "--run", str(trained_run), "--shift", "sideways"]) == 2
+    assert "valid: nominal, adversarial, random, beyond" in capsys.readouterr().err
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert cli.main(["evaluate", "--run", str(empty), "--shift", "nominal"]) == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
+    (empty / "config.json").write_text((trained_run / "config.json").read_text())
+    (empty / "run.json").write_text((trained_run / "run.json").read_text())
+    assert cli.main(["evaluate", "--run", str(empty), "--shift", "nominal"]) == 2
+    assert "no checkpoint" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("override, match", [("rho_d=0", "rho_d"), ("rho_d=-0.2", "rho_d"),
+                                             ("env.rho=-1", "rho"),
+                                             ("omega_lr=-0.05", "ascent")])
+def test_dro_bad_config_exits_2(override, match, capsys):
+    assert cli.main(["train", "--shield", "dsrl", "--set", override]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and match in err
