@@ -45,3 +45,131 @@ def learning_curve(run_dir, out=None) -> Path:
     fig.savefig(out)
     plt.close(fig)
     return out
+
+
+def _draw_obstacles(ax, env):
+    import matplotlib.patches as mpatches
+
+    for i, (cx, cy, r) in enumerate(env.config.obstacles):
+        ax.add_patch(mpatches.Circle((cx, cy), r, color="0.35", alpha=0.5,
+                                     label="obstacle (unsafe set)" if i == 0 else None))
+    gx, gy = env.config.goal
+    ax.add_patch(mpatches.Circle((gx, gy), env.config.goal_tolerance, fill=False, ls="--",
+                                 color="green", label="goal tolerance"))
+
+
+def trajectories_2d(env, trajectories: dict, title: str, out, violations: dict | None = None):
+    """Planar paths (label -> (T+1, n) states) with obstacles, start and goal, to scale.
+
+    Points where a barrier is violated (h < 0) are marked with red crosses.
+    """
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(5.2, 5.2), dpi=120)
+    _draw_obstacles(ax, env)
+    for i, (label, states) in enumerate(trajectories.items()):
+        states = np.asarray(states)
+        ax.plot(states[:, 0], states[:, 1], color=f"C{i}", lw=1.6, label=label)
+        if violations is not None and label in violations:
+            bad = np.asarray(violations[label])
+            if bad.any():
+                ax.plot(states[bad, 0], states[bad, 1], "x", color="red", ms=5,
+                        label="violation (h < 0)" if i == 0 else None)
+    start = np.asarray(env.config.start)
+    ax.plot(start[0], start[1], "ko", label="start")
+    ax.plot(*env.config.goal, "g*", ms=12, label="goal")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x position (m)")
+    ax.set_ylabel("y position (m)")
+    ax.set_title(title)
+    ax.legend(fontsize=7, loc="upper left")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out)
+    plt.close(fig)
+    return Path(out)
+
+
+def trajectories_cone(env, trajectories: dict, title: str, out):
+    """3D quadcopter paths inside the glide-slope cone surface, to scale."""
+    plt = _pyplot()
+    fig = plt.figure(figsize=(6, 5.2), dpi=120)
+    ax = fig.add_subplot(projection="3d")
+    delta = env.config.cone_half_angle
+    z_top = max(float(np.max(np.asarray(s)[:, 2])) for s in trajectories.values()) * 1.05
+    zz, tt = np.meshgrid(np.linspace(0, z_top, 30), np.linspace(0, 2 * np.pi, 60))
+    rr = zz * np.tan(delta)
+    gx, gy, gz = env.config.goal
+    ax.plot_surface(gx + rr * np.cos(tt), gy + rr * np.sin(tt), gz + zz, color="0.6",
+                    alpha=0.18, linewidth=0)
+    cone_label = f"glide-slope cone (δ = {np.degrees(delta):.0f}°)"
+    ax.plot([], [], color="0.6", lw=6, alpha=0.4, label=cone_label)
+    for i, (label, states) in enumerate(trajectories.items()):
+        s = np.asarray(states)
+        ax.plot(s[:, 0], s[:, 1], s[:, 2], color=f"C{i}", lw=1.6, label=label)
+        h = np.asarray([float(env.barriers(np.asarray(x, np.float32))[0]) for x in s])
+        if (h < 0).any():
+            ax.scatter(s[h < 0, 0], s[h < 0, 1], s[h < 0, 2], color="red", marker="x", s=12,
+                       label="violation (outside cone)" if i == 0 else None)
+    start = np.asarray(env.config.start)
+    ax.scatter([start[0]], [start[1]], [start[2]], color="k", label="start")
+    ax.scatter([gx], [gy], [gz], color="green", marker="*", s=80, label="landing site (goal)")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_zlabel("altitude z (m)")
+    ax.set_title(title)
+    ax.legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    fig.savefig(out)
+    plt.close(fig)
+    return Path(out)
+
+
+def violation_vs_shift(curves: dict, rho: float, title: str, out):
+    """Violation rate against shift size (label -> (sizes, rates, stds))."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6, 3.8), dpi=120)
+    for i, (label, (sizes, rates, stds)) in enumerate(curves.items()):
+        sizes, rates, stds = map(np.asarray, (sizes, rates, stds))
+        ax.plot(sizes, rates, "o-", color=f"C{i}", label=label)
+        ax.fill_between(sizes, np.clip(rates - stds, 0, 1), np.clip(rates + stds, 0, 1),
+                        color=f"C{i}", alpha=0.15)
+    ax.axvline(rho, color="k", ls=":", label="ambiguity radius ρ")
+    ax.set_xlabel("shift of the disturbance mean, worst direction (units of ω)")
+    ax.set_ylabel("violation rate (episodes)")
+    ax.set_ylim(-0.03, 1.03)
+    ax.set_title(title)
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out)
+    plt.close(fig)
+    return Path(out)
+
+
+def omega_path(omegas, centre, radius, title: str, out, dims=(0, 1)):
+    """The learned ω per episode (seeds, episodes, n) projected on two components."""
+    import matplotlib.patches as mpatches
+
+    plt = _pyplot()
+    omegas = np.asarray(omegas)
+    fig, ax = plt.subplots(figsize=(4.8, 4.8), dpi=120)
+    c = np.asarray(centre)[list(dims)]
+    ax.add_patch(mpatches.Circle(c, radius, fill=False, color="k", label="ball boundary ρ_d"))
+    for s in range(omegas.shape[0]):
+        path = omegas[s][:, list(dims)]
+        ax.plot(path[:, 0], path[:, 1], ".-", ms=3, lw=0.8, color=f"C{s}", label=f"seed {s}")
+        ax.plot(*path[0], "o", color=f"C{s}")
+        ax.plot(*path[-1], "s", color=f"C{s}")
+    ax.plot(*c, "k+", ms=10, label="prior mean (centre)")
+    ax.set_aspect("equal")
+    ax.set_xlim(c[0] - 1.3 * radius, c[0] + 1.3 * radius)
+    ax.set_ylim(c[1] - 1.3 * radius, c[1] + 1.3 * radius)
+    ax.set_xlabel(f"ω component {dims[0]} (m/s)")
+    ax.set_ylabel(f"ω component {dims[1]} (m/s)")
+    ax.set_title(title)
+    ax.legend(fontsize=7, loc="lower left")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out)
+    plt.close(fig)
+    return Path(out)
