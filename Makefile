@@ -1,6 +1,7 @@
 PY ?= .venv/bin/python
 ENV ?= dubins1
 SEEDS ?= 3
+COMPARE_SEEDS ?= 5
 SHIELD ?= nominal
 EPISODES ?=
 OUT ?=
@@ -8,7 +9,7 @@ OUT ?=
 EPISODES_ARG = $(if $(EPISODES),--episodes $(EPISODES),)
 OUT_ARG = $(if $(OUT),--out $(OUT),)
 
-.PHONY: install test test-fast lint bench bench-qp bench-train train sweep
+.PHONY: install test test-fast lint bench bench-qp bench-train train sweep compare evaluate
 
 install:
 	python3 -m venv .venv
@@ -37,3 +38,9 @@ bench-qp:
 
 bench-train:
 	$(PY) -m benchmarks.bench_train --out docs/benchmarks.md
+
+compare:
+	$(PY) -m dsrl_jax compare --env $(ENV) --seeds $(COMPARE_SEEDS) --out $(if $(OUT),$(OUT),runs/compare-$(ENV)) $(EPISODES_ARG)
+
+evaluate:
+	$(PY) -m dsrl_jax evaluate --run $(RUN) --shift all

@@ -92,7 +92,8 @@ def _summary(m) -> dict:
             "mean_return": float(np.mean(m["return"])), "episodes": int(np.size(m["return"]))}
 
 
-def evaluate(policy, shift: str, episodes: int = 32, key=None, directions: int = 16) -> dict:
+def evaluate(policy, shift: str, episodes: int = 32, key=None, directions: int = 16,
+             size: float | None = None) -> dict:
     """Evaluate every seed of a ``LoadedPolicy`` under one shift protocol.
 
     Args:
@@ -102,6 +103,7 @@ def evaluate(policy, shift: str, episodes: int = 32, key=None, directions: int =
         key: PRNG key (default ``PRNGKey(1234)``: the same draws for every
             policy, so modes are compared on identical episodes).
         directions: number of candidate directions (>= 16 by protocol).
+        size: override the shift size (e.g. a sweep from 0 to 2 rho).
 
     Returns:
         ``{"shift", "size", "per_seed": [...], "pooled": {...}, "across_seeds": {...}}``.
@@ -113,7 +115,10 @@ def evaluate(policy, shift: str, episodes: int = 32, key=None, directions: int =
     env = policy.env
     key = jax.random.PRNGKey(1234) if key is None else key
     rho = env.config.shift_size
-    size = {"nominal": 0.0, "adversarial": rho, "random": rho, "beyond": 2 * rho}[shift]
+    if size is None:
+        size = {"nominal": 0.0, "adversarial": rho, "random": rho, "beyond": 2 * rho}[shift]
+    elif not size >= 0:
+        raise ValueError(f"shift size must be >= 0, got {size}")
     n, dims = env.state_size, env.config.shift_dims
     per_seed, pooled = [], []
     for seed in range(policy.num_seeds):
