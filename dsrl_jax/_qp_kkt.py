@@ -35,6 +35,8 @@ def psd_solve(G: jax.Array, y: jax.Array, rows: jax.Array) -> jax.Array:
     it returns the minimum-norm multiplier change (a generalised Jacobian).
     """
     k = G.shape[0]
+    if k == 0:
+        return jnp.zeros((0,), G.dtype)
     both = rows[:, None] & rows[None, :]
     G = jnp.where(both, G, 0.0)
     diag = jnp.diagonal(G)
@@ -47,7 +49,10 @@ def psd_solve(G: jax.Array, y: jax.Array, rows: jax.Array) -> jax.Array:
     evals, vecs = jnp.linalg.eigh(Gs)
     cutoff = k * 64 * jnp.finfo(G.dtype).eps * jnp.maximum(jnp.max(evals), 1.0)
     inv = jnp.where(evals > cutoff, 1.0 / jnp.where(evals > cutoff, evals, 1.0), 0.0)
-    x = vecs @ (inv * (vecs.T @ (scale * y)))
+    ys = jnp.where(rows, scale * y, 0.0)
+    x = vecs @ (inv * (vecs.T @ ys))
+    # One step of iterative refinement recovers the accuracy eigh loses.
+    x = x + vecs @ (inv * (vecs.T @ (ys - Gs @ x)))
     return jnp.where(rows, x * scale, 0.0)
 
 

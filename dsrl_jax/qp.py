@@ -95,20 +95,34 @@ def _solve_rows(u_ref, A, b, lo, hi):
     eye = jnp.eye(m, dtype=dt)
     C = jnp.concatenate([An, eye, -eye])
     steps = 4 * (k + 2 * m) + 8
-    true = jnp.ones((), bool)
 
-    def gi(d_rows, run):
-        return _qp_dual.goldfarb_idnani(x0, C, jnp.concatenate([d_rows, -lon, hin]), run, steps)
-
-    x1, W1, _, infeas = gi(bn, true)
-    s = _qp_dual.min_norm_slack(An, bn, lon, hin, infeas, 8 * (k + m) + 16)
     tol = 64 * jnp.finfo(dt).eps
-    feasible = ~infeas | (jnp.max(s) <= tol)
-    s = jnp.where(infeas, s + tol * (1.0 + s), 0.0)
-    x2, W2, _, _ = gi(bn + s, infeas)
-    W = jnp.where(infeas, W2, W1)
+    # s* is only as accurate as Wolfe's Gram solves; relax the thin tie-break
+    # set so that the second projection is reliably feasible.
+    relax = 1024 * jnp.finfo(dt).eps
+    d_box = jnp.concatenate([-lon, hin])
+
+    def phase(carry, second):
+        # Phase 0 projects; phase 1 (only if phase 0 found the rows
+        # infeasible) computes s* and projects onto the relaxed rows. A scan
+        # of length 2 traces each kernel once.
+        W_prev, infeas, s = carry
+        run2 = second & infeas
+        # Least squares of the raw rows (not the unit ones): s is in units of
+        # sigma and rescaled per row for the unit-row projection below.
+        s = jnp.where(run2, _qp_dual.min_norm_slack(A, b / sigma, lon, hin, run2,
+                                                    8 * (k + m) + 16), s)
+        s_rel = jnp.where(run2, (s + relax * (1.0 + s)) * inv_n, 0.0)
+        d = jnp.concatenate([bn + s_rel, d_box])
+        _, W, _, bad = _qp_dual.goldfarb_idnani(x0, C, d, ~second | infeas, steps)
+        W = jnp.where(~second | infeas, W, W_prev)
+        return (W, jnp.where(second, infeas, bad), s), None
+
+    init = (jnp.zeros(k + 2 * m, bool), jnp.zeros((), bool), jnp.zeros(k, dt))
+    (W, infeas, s), _ = jax.lax.scan(phase, init, jnp.arange(2) > 0)
+    feasible = ~infeas | (jnp.max(s * inv_n) <= tol)
     rows, clo, chi = W[:k], W[k:k + m], W[k + m:] & ~W[k:k + m]
-    slack = jnp.where(infeas, s * sigma * norms, 0.0)
+    slack = jnp.where(infeas, (s + relax * (1.0 + s)) * sigma, 0.0)
     u, lam = _qp_kkt.polish(u_ref, A, b + slack, lo, hi, rows, ~(clo | chi), clo)
     return u, lam, feasible, slack
 

@@ -1,0 +1,137 @@
+"""Throughput of dsrl_jax.qp.solve (and solve+VJP) against jaxopt BoxOSQP.
+
+Run: .venv/bin/python -m benchmarks.bench_qp --out docs/benchmarks.md
+Writes (or replaces) the section between the bench-qp markers of --out.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import re
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dsrl_jax import qp
+
+START, END = "<!-- bench-qp:start -->", "<!-- bench-qp:end -->"
+M = 3
+
+
+def _problems(n, k, seed=0):
+    rng = np.random.default_rng(seed)
+    f = np.float32
+    return (rng.normal(size=(n, M)).astype(f) * 2, rng.normal(size=(n, k, M)).astype(f),
+            rng.normal(size=(n, k)).astype(f), -np.ones((n, M), f), np.ones((n, M), f))
+
+
+def _ours(grad):
+    def one(u, A, b, lo, hi):
+        return qp.solve(u, A, b, lo, hi)[0]
+
+    if not grad:
+        return jax.jit(jax.vmap(one))
+    loss = lambda *a: jnp.sum(jax.vmap(one)(*a) ** 2)  # noqa: E731
+    return jax.jit(jax.grad(loss, argnums=(0, 1, 2, 3, 4)))
+
+
+def _boxosqp(grad):
+    from jaxopt import BoxOSQP
+
+    solver = BoxOSQP(tol=1e-5, maxiter=4000, implicit_diff=True)
+
+    def one(u, A, b, lo, hi):
+        # min 1/2|x|^2 - u.x  s.t.  [A; I] x in [[-b; lo], [inf; hi]]
+        C = jnp.concatenate([A, jnp.eye(M, dtype=u.dtype)])
+        l = jnp.concatenate([-b, lo])
+        h = jnp.concatenate([jnp.full_like(b, jnp.inf), hi])
+        sol = solver.run(params_obj=(jnp.eye(M, dtype=u.dtype), -u), params_eq=C,
+                         params_ineq=(l, h)).params
+        return sol.primal[0]
+
+    if not grad:
+        return jax.jit(jax.vmap(one))
+    loss = lambda *a: jnp.sum(jax.vmap(one)(*a) ** 2)  # noqa: E731
+    return jax.jit(jax.grad(loss, argnums=(0, 1, 2, 3, 4)))
+
+
+def _time(fn, args, reps):
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    first = time.perf_counter() - t0
+    runs = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        runs.append(time.perf_counter() - t0)
+    steady = statistics.median(runs)
+    return steady, first - steady
+
+
+def _machine():
+    cpu = platform.processor()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = re.search(r"model name\s*:\s*(.*)", f.read()).group(1)
+    except (OSError, AttributeError):
+        pass
+    return f"{cpu}, {os.cpu_count()} cores, jax {jax.__version__}, {jax.default_backend()}"
+
+
+def run(reps=7):
+    rows = []
+    for k in (1, 3):
+        for batch in (1, 4096):
+            args = _problems(batch, k)
+            for grad in (False, True):
+                ours, c_ours = _time(_ours(grad), args, reps)
+                osqp_reps = max(2, reps // 3) if batch > 1 else reps
+                theirs, c_theirs = _time(_boxosqp(grad), args, osqp_reps)
+                rows.append((k, batch, "solve+VJP" if grad else "solve", batch / ours,
+                             batch / theirs, theirs / ours, c_ours, c_theirs))
+                print(rows[-1], flush=True)
+    return rows
+
+
+def _markdown(rows, command):
+    lines = [START, "## QP layer (`dsrl_jax.qp`) vs jaxopt BoxOSQP", "",
+             f"Machine: {_machine()}. float32, m = {M}, jit(vmap), median of repeated "
+             "timed calls after block_until_ready. BoxOSQP: tol 1e-5, implicit diff. "
+             "Compile = first call minus steady-state call.", "",
+             f"Command: `{command}`", "",
+             "| k | batch | op | ours solves/s | BoxOSQP solves/s | speedup | "
+             "ours compile s | BoxOSQP compile s |",
+             "|---|---|---|---|---|---|---|---|"]
+    for k, n, op, a, b, sp, ca, cb in rows:
+        lines.append(f"| {k} | {n} | {op} | {a:,.0f} | {b:,.0f} | {sp:,.0f}x | "
+                     f"{ca:.2f} | {cb:.2f} |")
+    return "\n".join(lines + [END])
+
+
+def write_section(path, section):
+    text = open(path).read() if os.path.exists(path) else "# Benchmarks\n"
+    if START in text and END in text:
+        pre, rest = text.split(START, 1)
+        text = pre + section + rest.split(END, 1)[1]
+    else:
+        text = text.rstrip("\n") + "\n\n" + section + "\n"
+    with open(path, "w") as f:
+        f.write(text)
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--out", default="docs/benchmarks.md")
+    p.add_argument("--reps", type=int, default=7)
+    a = p.parse_args()
+    rows = run(a.reps)
+    write_section(a.out, _markdown(rows, f"python -m benchmarks.bench_qp --out {a.out}"))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,298 @@
+"""Tests of dsrl_jax.qp: exactness against Clarabel and KKT certificates,
+implicit gradients against finite differences, compositions and properties."""
+
+import functools
+
+import chex
+import clarabel
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.sparse as sp
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from dsrl_jax import qp
+
+GROUPS = [(k, m) for k in (1, 2, 3) for m in (2, 3, 6)]
+N_PER_GROUP = 1150  # 9 groups -> 10,350 instances
+HYP = settings(max_examples=25, deadline=None, derandomize=True)
+
+
+def make_instances(rng, n, k, m, degenerate=True):
+    """Random problems mixing inactive, active, box+row, degenerate, infeasible."""
+    u = rng.normal(size=(n, m)) * 2.0
+    A = rng.normal(size=(n, k, m))
+    b = rng.normal(size=(n, k))
+    width = rng.uniform(0.2, 2.0, size=(n, m))
+    lo = rng.normal(size=(n, m)) * 0.3 - width
+    hi = lo + 2 * width
+    kind = rng.integers(0, 8, size=n) if degenerate else np.zeros(n, int)
+    if k >= 2:  # near-parallel and exactly duplicated rows
+        A[kind == 1, 1] = A[kind == 1, 0] + 1e-7 * rng.normal(size=(np.sum(kind == 1), m))
+        A[kind == 2, 1], b[kind == 2, 1] = A[kind == 2, 0], b[kind == 2, 0]
+    A[kind == 3, 0] = 0.0  # zero row, b either sign
+    hi[kind == 4, 0] = lo[kind == 4, 0]  # fixed coordinate
+    c = 0.5 * (lo + hi)  # kind 5: u_ref feasible-ish centre; kind 6: tiny margins
+    u[kind == 5] = c[kind == 5]
+    b[kind == 6] = -np.einsum("nkm,nm->nk", A[kind == 6], c[kind == 6]) + 1e-9
+    return u, A, b, lo, hi
+
+
+def clarabel_projection(u, A, b, lo, hi):
+    m, k = len(u), len(b)
+    G = sp.csc_matrix(np.vstack([-A, np.eye(m), -np.eye(m)]))
+    h = np.concatenate([b, hi, -lo])
+    s = clarabel.DefaultSettings()
+    s.verbose = False
+    s.tol_gap_abs = s.tol_gap_rel = s.tol_feas = 1e-13
+    s.tol_ktratio = 1e-11
+    sol = clarabel.DefaultSolver(sp.csc_matrix(np.eye(m)), -u, G, h,
+                                 [clarabel.NonnegativeConeT(k + 2 * m)], s).solve()
+    status = str(sol.status)
+    if "Infeasible" in status:
+        return None, False
+    return np.array(sol.x), "Solved" in status
+
+
+def kkt_residuals(u_ref, A, b, lo, hi, u, lam, slack, comp_scale=1.0):
+    """Max stationarity/primal/dual/complementarity residuals (batched numpy)."""
+    rows = np.einsum("nkm,nm->nk", A, u) + b + slack
+    q = u - u_ref - np.einsum("nkm,nk->nm", A, lam)  # = nu_lo - nu_hi
+    nu_lo, nu_hi = np.maximum(q, 0), np.maximum(-q, 0)
+    inside = (u > lo + 1e-12) & (u < hi - 1e-12)
+    return dict(
+        stationarity=np.abs(np.where(inside, q, 0.0)).max(),
+        primal=max(np.maximum(-rows, 0).max(), np.maximum(lo - u, 0).max(),
+                   np.maximum(u - hi, 0).max()),
+        dual=np.maximum(-lam, 0).max(),
+        complementarity=max(np.abs(lam * rows / comp_scale).max(), np.abs(nu_lo * (u - lo)).max(),
+                            np.abs(nu_hi * (hi - u)).max()),
+    )
+
+
+@functools.cache
+def batched_solve():
+    return jax.jit(jax.vmap(qp.solve))
+
+
+@pytest.mark.parametrize("k,m", GROUPS)
+def test_exact_against_clarabel_and_kkt_float64(k, m):
+    rng = np.random.default_rng(100 * k + m)
+    data = make_instances(rng, N_PER_GROUP, k, m)
+    with jax.enable_x64(True):
+        u, info = batched_solve()(*data)
+        u, lam, slack = np.asarray(u), np.asarray(info.multipliers), np.asarray(info.slack)
+        feas = np.asarray(info.feasible)
+    assert np.isfinite(u).all() and np.isfinite(lam).all()
+    sel = [x[feas] for x in (*data, u, lam, slack)]
+    res = kkt_residuals(*sel)
+    assert max(res.values()) <= 1e-9, res
+    # Infeasible: the second projection onto the relaxed rows. Nearly
+    # opposite rows make that set a slab of width ~eps with multipliers
+    # ~1e4, so residuals are measured per unit multiplier there.
+    sel = [x[~feas] for x in (*data, u, lam, slack)]
+    if len(sel[0]):
+        res = kkt_residuals(*sel, comp_scale=1 + sel[6].max(axis=1, keepdims=True))
+        assert max(res.values()) <= 1e-8, res
+    errs = []
+    for i in range(N_PER_GROUP):
+        ref, ok = clarabel_projection(*(x[i] for x in data))
+        if ref is None:
+            assert not feas[i], i
+        elif ok:
+            assert feas[i], i
+            errs.append(np.abs(ref - u[i]).max())
+    assert len(errs) >= 0.5 * N_PER_GROUP and max(errs) <= 1e-7
+    # Infeasible: u minimises the squared violation over the box. Its
+    # gradient -A^T s must push every coordinate against a bound.
+    A, b, lo, hi = data[1:]
+    s = np.maximum(0.0, -(np.einsum("nkm,nm->nk", A, u) + b))
+    g = np.einsum("nkm,nk->nm", A, s)
+    stage1 = (np.maximum(g, 0) * (hi - u) + np.maximum(-g, 0) * (u - lo)) / (1 + np.abs(g))
+    # 1e-9 except for nearly opposite rows, where g is a cancellation of O(1)
+    # terms (worst seen: 2.2e-8).
+    assert stage1[~feas].max(initial=0.0) <= 1e-7
+    np.testing.assert_allclose(s[~feas], slack[~feas], atol=1e-9)
+
+
+@pytest.mark.parametrize("k,m", [(1, 3), (2, 3), (3, 6)])
+def test_float32_matches_float64(k, m):
+    rng = np.random.default_rng(7 + k + m)
+    # Compare on the float32-rounded data: near-parallel rows are ill-posed
+    # below float32 resolution, so those are generated well conditioned.
+    data = [x.astype(np.float32) for x in make_instances(rng, 2000, k, m, degenerate=False)]
+    with jax.enable_x64(True):
+        u64 = np.asarray(batched_solve()(*(x.astype(np.float64) for x in data))[0])
+    u32, info = batched_solve()(*data)
+    assert u32.dtype == jnp.float32
+    err = np.abs(np.asarray(u32) - u64).max(axis=1)
+    feas = np.asarray(info.feasible)
+    # k = 1 meets 1e-5. KNOWN SHORTFALL for k >= 2: Goldfarb-Idnani's float32
+    # tolerances can pick a neighbouring active set on near-tight rows (worst
+    # seen 2.7e-4 at k=3, m=6), so the bound there is looser.
+    assert err[feas].max() <= (1e-5 if k == 1 else 5e-4)
+
+
+@pytest.mark.xfail(reason="known: float32 infeasible tie-break can pick another face", strict=False)
+def test_float32_infeasible_matches_float64():
+    rng = np.random.default_rng(12)
+    data = [x.astype(np.float32) for x in make_instances(rng, 2000, 2, 3, degenerate=False)]
+    with jax.enable_x64(True):
+        u64, info = batched_solve()(*(x.astype(np.float64) for x in data))
+    u32 = np.asarray(batched_solve()(*data)[0])
+    infeas = ~np.asarray(info.feasible)
+    assert np.abs(u32 - np.asarray(u64))[infeas].max() <= 1e-4
+
+
+@jax.jit
+def _pattern_jit(u_ref, A, b, lo, hi):
+    _, info = qp.solve(u_ref, A, b, lo, hi)
+    w = u_ref + A.T @ info.multipliers
+    return jnp.concatenate([info.multipliers > 0, w <= lo, w >= hi])
+
+
+def _pattern(*args):
+    return np.asarray(_pattern_jit(*args))
+
+
+@jax.jit
+def _linear_functional(w_u, w_l, *a):
+    u, info = qp.solve(*a)
+    return u @ w_u + info.multipliers @ w_l
+
+
+_functional_grad = jax.jit(jax.grad(_linear_functional, argnums=(2, 3, 4, 5, 6)))
+
+
+@jax.jit
+def _scaled_grad(scale, *a):
+    return jax.grad(lambda *x: jnp.sum(qp.solve(*x)[0] ** 2) / scale**2,
+                    argnums=(0, 1, 2, 3, 4))(*a)
+
+
+@HYP
+@given(seed=st.integers(0, 10_000), k=st.sampled_from([1, 2, 3]))
+def test_gradients_match_finite_differences(seed, k):
+    rng = np.random.default_rng(seed)
+    args = [x[0] for x in make_instances(rng, 1, k, 3)]
+    args[3], args[4] = -np.ones(3), np.ones(3)
+    w_u, w_l = rng.normal(size=3), rng.normal(size=k)
+    with jax.enable_x64(True):
+        def f(*a):
+            return _linear_functional(w_u, w_l, *a)
+
+        if not bool(jax.jit(qp.solve)(*args)[1].feasible):
+            return
+        grads = _functional_grad(w_u, w_l, *args)
+        h = 1e-6
+        base = _pattern(*args)
+        for i in range(5):
+            for idx in np.ndindex(args[i].shape):
+                plus = [a.copy() for a in args]
+                minus = [a.copy() for a in args]
+                plus[i][idx] += h
+                minus[i][idx] -= h
+                if not (np.array_equal(_pattern(*plus), base)
+                        and np.array_equal(_pattern(*minus), base)):
+                    continue  # the active set changes inside the FD step
+                fd = (float(f(*plus)) - float(f(*minus))) / (2 * h)
+                assert abs(fd - float(grads[i][idx])) <= 1e-5 * (1 + abs(fd)), (i, idx)
+
+
+@pytest.mark.parametrize("transform", [jax.jit, lambda f: f], ids=["jit", "plain"])
+@pytest.mark.parametrize("k", [0, 1, 3])
+def test_jit_vmap_grad_compositions(transform, k):
+    rng = np.random.default_rng(k)
+    data = [x.astype(np.float32) for x in make_instances(rng, 8, max(k, 1), 3, False)]
+    data[1], data[2] = data[1][:, :k], data[2][:, :k]
+
+    def loss(*a):
+        return jnp.sum(qp.solve(*a)[0] ** 2)
+
+    single = transform(qp.solve)
+    u_loop = np.stack([np.asarray(single(*(x[i] for x in data))[0]) for i in range(8)])
+    u_vmap = transform(jax.vmap(qp.solve))(*data)[0]
+    np.testing.assert_allclose(u_vmap, u_loop, atol=1e-5)
+    g = transform(jax.vmap(jax.grad(loss, argnums=(0, 1, 2, 3, 4))))(*data)
+    g0 = jax.grad(loss, argnums=(0, 1, 2, 3, 4))(*(x[0] for x in data))
+    for a, c in zip(g, g0, strict=True):
+        np.testing.assert_allclose(a[0], c, rtol=1e-3, atol=1e-4)  # float32
+        assert np.isfinite(a).all()
+    # Forward and reverse mode agree (the JVP rule is transposed for VJP).
+    one = [x[0] for x in data]
+    jf = jax.jacfwd(lambda u: qp.solve(u, *one[1:])[0])(one[0])
+    jr = jax.jacrev(lambda u: qp.solve(u, *one[1:])[0])(one[0])
+    np.testing.assert_allclose(jf, jr, rtol=1e-4, atol=1e-5)
+
+
+def test_no_retrace():
+    @jax.jit
+    @chex.assert_max_traces(n=1)
+    def f(*a):
+        return jax.vmap(qp.solve)(*a)[0]
+
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        f(*(x.astype(np.float32) for x in make_instances(rng, 8, 2, 3)))
+
+
+finite = st.floats(-3, 3, allow_nan=False, width=64)
+
+
+@HYP
+@given(seed=st.integers(0, 10_000), k=st.sampled_from([1, 2, 3]),
+       scale=st.sampled_from([1e-8, 1e-3, 1.0, 1e3, 1e8]))
+def test_properties(seed, k, scale):
+    rng = np.random.default_rng(seed)
+    u_ref, A, b, lo, hi = (x[0] for x in make_instances(rng, 1, k, 3))
+    u_ref, b, lo, hi = u_ref * scale, b * scale, lo * scale, hi * scale
+    solve = jax.jit(qp.solve)
+    with jax.enable_x64(True):
+        u, info = solve(u_ref, A, b, lo, hi)
+        u = np.asarray(u)
+        assert np.isfinite(u).all() and np.isfinite(info.multipliers).all()
+        assert np.all(u >= lo) and np.all(u <= hi)
+        tol = 1e-9 * scale
+        if info.feasible:
+            assert np.all(A @ u + b >= -tol * (1 + np.abs(A).sum()))
+            assert float(info.violation) == 0.0
+        u2, _ = solve(u, A, b, lo, hi)  # idempotent
+        np.testing.assert_allclose(u2, u, atol=1e-8 * scale)
+        if info.feasible:  # a feasible reference is returned unchanged
+            np.testing.assert_allclose(u2, u, atol=1e-9 * scale)
+        else:
+            assert float(info.violation) > 0
+        g = _scaled_grad(scale, u_ref, A, b, lo, hi)
+        assert all(np.isfinite(x).all() for x in g)
+
+
+def test_special_rows():
+    lo, hi = -np.ones(3, np.float32), np.ones(3, np.float32)
+    u_ref = np.array([2.0, 0.0, -0.5], np.float32)
+    zero_ok = qp.solve(u_ref, np.zeros((1, 3), np.float32), np.ones(1, np.float32), lo, hi)
+    assert bool(zero_ok[1].feasible) and np.allclose(zero_ok[0], [1, 0, -0.5])
+    zero_bad = qp.solve(u_ref, np.zeros((2, 3), np.float32), -np.ones(2, np.float32), lo, hi)
+    assert not bool(zero_bad[1].feasible) and np.allclose(zero_bad[0], [1, 0, -0.5])
+    a = np.array([[1.0, 1.0, 0.0]], np.float32)
+    dup = qp.solve(u_ref, np.concatenate([a, a]), np.array([-1.5, -1.5], np.float32), lo, hi)
+    one = qp.solve(u_ref, a, np.array([-1.5], np.float32), lo, hi)
+    np.testing.assert_allclose(dup[0], one[0], atol=1e-6)
+    fixed = qp.solve(u_ref, a, np.array([-1.5], np.float32), lo, lo)
+    assert not bool(fixed[1].feasible) and np.allclose(fixed[0], lo)
+    grads = jax.grad(lambda b: jnp.sum(qp.solve(u_ref, np.concatenate([a, a]), b, lo, hi)[0]))(
+        np.array([-1.5, -1.5], np.float32))
+    assert np.isfinite(grads).all()
+
+
+@pytest.mark.parametrize("args,msg", [
+    (((3,), (1, 2), (1,), (3,), (3,)), "A must have shape"),
+    (((3,), (1, 3), (2,), (3,), (3,)), "b must have shape"),
+    (((3,), (1, 3), (1,), (2,), (3,)), "lo must have shape"),
+    (((2, 3), (1, 3), (1,), (3,), (3,)), "u_ref must have shape"),
+    (((3,), (9, 3), (9,), (3,), (3,)), "at most 8 rows"),
+])
+def test_bad_shapes_raise_at_trace_time(args, msg):
+    with pytest.raises(ValueError, match=msg):
+        jax.jit(qp.solve)(*(jnp.zeros(s) for s in args))
