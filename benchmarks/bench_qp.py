@@ -11,6 +11,7 @@ import os
 import platform
 import re
 import statistics
+import sys
 import time
 
 import jax
@@ -130,7 +131,9 @@ def main():
     p.add_argument("--reps", type=int, default=7)
     a = p.parse_args()
     rows = run(a.reps)
-    write_section(a.out, _markdown(rows, f"python -m benchmarks.bench_qp --out {a.out}"))
+    py = os.path.relpath(sys.executable) if ".venv" in sys.executable else "python"
+    command = " ".join([py, "-m", "benchmarks.bench_qp", *sys.argv[1:]])
+    write_section(a.out, _markdown(rows, command))
 
 
 if __name__ == "__main__":
