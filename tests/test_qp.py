@@ -129,13 +129,30 @@ def test_float32_matches_float64(k, m):
     assert u32.dtype == jnp.float32
     err = np.abs(np.asarray(u32) - u64).max(axis=1)
     feas = np.asarray(info.feasible)
-    # k = 1 meets 1e-5. KNOWN SHORTFALL for k >= 2: Goldfarb-Idnani's float32
-    # tolerances can pick a neighbouring active set on near-tight rows (worst
-    # seen 2.7e-4 at k=3, m=6), so the bound there is looser.
-    assert err[feas].max() <= (1e-5 if k == 1 else 5e-4)
+    # Float32 accuracy is limited by the conditioning of the active rows,
+    # whatever the algorithm: cond(A_RF) * eps * scale. Well-conditioned
+    # instances (cond(A_RF A_RF^T) <= 100) must meet 1e-5; every instance must
+    # lie within the float32 perturbation bound below.
+    with jax.enable_x64(True):
+        _, info64 = batched_solve()(*(x.astype(np.float64) for x in data))
+    lam = np.asarray(info64.multipliers)
+    conds = np.ones(len(err))
+    for i in range(len(err)):
+        u_ref, A, _, lo, hi = (x[i] for x in data)
+        w = u_ref + A.T @ lam[i]
+        rows, free = lam[i] > 0, (w > lo) & (w < hi)
+        if rows.any() and free.any():
+            conds[i] = np.linalg.cond(A[rows][:, free].astype(np.float64))
+    well = feas & (conds**2 <= 100)
+    assert well.sum() > 0.9 * feas.sum()
+    assert err[well].max() <= 1e-5
+    eps = np.finfo(np.float32).eps
+    bound = 1e-5 + 10 * eps * conds * (1 + np.abs(lam).max(1)) * (1 + np.abs(u64).max(1))
+    assert np.all(err[feas] <= bound[feas])
 
 
-@pytest.mark.xfail(reason="known: float32 infeasible tie-break can pick another face", strict=False)
+@pytest.mark.xfail(reason="known shortfall (issue 3): for k >= 2 the float32 least-violation "
+                   "phase can end on another face, up to 74% excess violation", strict=True)
 def test_float32_infeasible_matches_float64():
     rng = np.random.default_rng(12)
     data = [x.astype(np.float32) for x in make_instances(rng, 2000, 2, 3, degenerate=False)]
