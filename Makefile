@@ -9,7 +9,7 @@ OUT ?=
 EPISODES_ARG = $(if $(EPISODES),--episodes $(EPISODES),)
 OUT_ARG = $(if $(OUT),--out $(OUT),)
 
-.PHONY: install test test-fast lint bench bench-qp bench-train train sweep compare evaluate
+.PHONY: install test test-slow lint bench bench-qp bench-train train sweep compare evaluate
 
 install:
 	python3 -m venv .venv
@@ -17,10 +17,10 @@ install:
 	.venv/bin/pip install -e ".[dev]"
 
 test:
-	$(PY) -m pytest -q
-
-test-fast:
 	$(PY) -m pytest -q -m "not slow"
+
+test-slow:
+	$(PY) -m pytest -q -m slow
 
 lint:
 	.venv/bin/ruff check dsrl_jax tests experiments benchmarks
