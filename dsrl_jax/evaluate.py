@@ -56,7 +56,7 @@ def shift_directions(state_size: int, dims: tuple[int, ...], count: int = 16) ->
 def _episode_metrics(env, policy_fn, omega_hat, params, x0, w):
     traj = rollout.rollout(env, policy_fn, x0, w, omega_hat, params)
     h_min = jnp.min(traj.barriers)
-    success = env.goal_distance(traj.states[-1]) <= env.config.goal_tolerance
+    success = rollout.reached_goal(env, traj.states)
     return {"violation": h_min < 0, "min_h": h_min, "success": success,
             "return": jnp.sum(traj.rewards)}
 

@@ -74,3 +74,14 @@ def rollout(env, policy_fn, x0, w, omega_hat, params: shield_lib.ShieldParams, h
 def discounted_return(rewards: jax.Array, gamma) -> jax.Array:
     """``sum_k gamma^k R_k``; paper eq. loss is its negative."""
     return jnp.sum(rewards * gamma ** jnp.arange(rewards.shape[-1]), axis=-1)
+
+
+def reached_goal(env, states: jax.Array) -> jax.Array:
+    """Success: the goal distance fell within ``goal_tolerance`` at some step.
+
+    ``states`` (T + 1, n). "Reached" rather than "ended at": a policy under a
+    shifted disturbance may be pushed off the goal after reaching it, which is
+    a tracking error, not a failure to get there. A policy that never moves
+    never succeeds.
+    """
+    return jnp.min(jax.vmap(env.goal_distance)(states)) <= env.config.goal_tolerance

@@ -154,13 +154,14 @@ def make_train_fns(config: Config) -> TrainFns:
             learner, upd = jax.lax.cond(gstep + 1 >= config.warmup_steps, do_update, skip,
                                         learner, buffer, k_update)
             out = {"reward": nxt.reward, "h": nxt.metrics["h_min"],
+                   "dist": nxt.metrics["goal_distance"],
                    "intervention": jnp.linalg.norm(a_r - a), "infeasible": ~info.feasible,
                    "updated": gstep + 1 >= config.warmup_steps, **upd}
             return (learner, buffer, nxt, noise), out
 
         carry = (state.learner, state.buffer, env_state, ddpg.noise_init(m))
         inputs = (jnp.arange(horizon), jax.random.split(k_steps, horizon))
-        (learner, buffer, last, _), steps = jax.lax.scan(step, carry, inputs)
+        (learner, buffer, _, _), steps = jax.lax.scan(step, carry, inputs)
 
         # Deterministic evaluation under fresh prior draws: the reported figures.
         def evaluate(k):
@@ -169,7 +170,7 @@ def make_train_fns(config: Config) -> TrainFns:
                                    s0.info["disturbance"], omega_hat, params)
             h_min = jnp.min(traj.barriers)
             return (jnp.sum(traj.rewards), h_min, h_min < 0,
-                    env.goal_distance(traj.states[-1]) <= env.config.goal_tolerance)
+                    rollout.reached_goal(env, traj.states))
 
         ev = jax.vmap(evaluate)(jax.random.split(k_eval, config.eval_episodes))
 
@@ -185,7 +186,7 @@ def make_train_fns(config: Config) -> TrainFns:
             "return": jnp.sum(steps["reward"]),
             "min_h": jnp.min(steps["h"]),
             "violations": jnp.sum(steps["h"] < 0),
-            "success": env.goal_distance(last.pipeline_state) <= env.config.goal_tolerance,
+            "success": jnp.min(steps["dist"]) <= env.config.goal_tolerance,
             "intervention": jnp.mean(steps["intervention"]),
             "infeasible": jnp.sum(steps["infeasible"]),
             "critic_loss": jnp.sum(jnp.where(updated, steps["critic_loss"], 0)) / n_upd,

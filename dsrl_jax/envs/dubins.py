@@ -106,6 +106,9 @@ class Dubins1Config(DubinsConfig):
     disturbance_mean: tuple[float, ...] = (0.0, 0.0, 0.0)
     disturbance_std: tuple[float, ...] = (0.03, 0.03, 0.03)
     shift_dims: tuple[int, ...] = (0, 1)
+    # At rho = 0.35 policies trained with the nominal shield kept enough margin
+    # that the worst shift barely mattered (0-19% violations); at 0.5 it does.
+    rho: float = 0.5
     state_size: int = dataclasses.field(default=3, init=False, repr=False)
     action_size: int = dataclasses.field(default=3, init=False, repr=False)
 
