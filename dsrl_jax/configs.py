@@ -162,15 +162,30 @@ def field_type(config: Config, dotted: str):
     return hints[field or section]
 
 
-# Tuned per env: see docs/method.md for how these were chosen.
+# Tuned per env: see docs/method.md for how these were chosen. Shared by all:
+# distance_power 1 (the paper's squared distance makes the pull vanish near
+# the goal, so policies stall short of the tolerance), noise 0.2, gradient
+# clip 10, actor lr 3e-4, and a critic wider than the actor (critic precision
+# near the goal is what decides whether the policy settles inside the
+# tolerance: with a 64x64 critic dubins1 settled 0.25-0.4 m off the goal in
+# about a third of the seeds).
 _DEFAULTS: dict[str, dict[str, Any]] = {
     "dubins1": {
-        "episodes": 200,
+        "episodes": 150,
         "env": {"goal_tolerance": 0.3, "distance_power": 1.0},
-        "ddpg": {"noise_std": 0.2, "grad_clip_norm": 10.0, "actor_lr": 3e-4},
+        "ddpg": {"noise_std": 0.2, "grad_clip_norm": 10.0, "actor_lr": 3e-4,
+                 "critic_hidden": (256, 256)},
     },
     "dubins2": {},
-    "quad": {},
+    # The goal is the cone's apex, on the barrier's boundary: the nominal
+    # shield (blind to the prior's 0.03 m/s spread) lets the hovering quad
+    # graze h < 0 next to the apex; see the tuning notes in tests/test_training_slow.py.
+    "quad": {
+        "episodes": 120,
+        "env": {"distance_power": 1.0},
+        "ddpg": {"noise_std": 0.2, "grad_clip_norm": 10.0, "actor_lr": 3e-4,
+                 "critic_hidden": (128, 128)},
+    },
     "quad2": {},
 }
 

@@ -54,12 +54,15 @@ class QuadConfig(EnvConfig):
         goal: landing site (x, y, z); the paper's x_f.
         distance_weight: scale of ``R = -||r - r_f||^2`` (the paper's reward
             times this weight, which only rescales the critic's targets).
+        distance_power: exponent of the goal distance in the reward; 2 is the
+            paper's ``||r - r_f||^2``, 1 keeps a non-vanishing pull at the goal.
     """
 
     cone_half_angle: float = math.pi / 4
     gravity: float = 9.81
     goal: tuple[float, float, float] = (0.0, 0.0, 0.0)
     distance_weight: float = 0.1
+    distance_power: float = 2.0
     start: tuple[float, ...] = (5.0, 0.0, 6.0)
     start_spread: tuple[float, ...] = (0.2, 0.2, 0.2)
     goal_tolerance: float = 0.3
@@ -79,6 +82,8 @@ class QuadConfig(EnvConfig):
             )
         if self.gravity <= 0 or self.distance_weight <= 0:
             raise ValueError("gravity and distance_weight must be > 0")
+        if not self.distance_power > 0:
+            raise ValueError(f"distance_power must be > 0, got {self.distance_power}")
         if self.action_low[2] <= 0:
             raise ValueError("the vertical thrust bound action_low[2] must be > 0")
         # The start box must lie inside the cone: its lowest, widest corner.
@@ -110,8 +115,13 @@ class _QuadBase(ControlAffineEnv):
         return jnp.array([0.0, 0.0, -self.config.gravity], dtype)
 
     def _cost(self, x):
-        r = x[:3] - jnp.asarray(self.config.goal, x.dtype)
-        return self.config.distance_weight * jnp.sum(r**2)
+        c = self.config
+        sq = jnp.sum((x[:3] - jnp.asarray(c.goal, x.dtype)) ** 2)
+        if c.distance_power == 2.0:
+            dist_term = sq
+        else:  # safe at the goal itself: d/dx sqrt(0) would be inf
+            dist_term = jnp.where(sq > 0, jnp.where(sq > 0, sq, 1.0) ** (c.distance_power / 2), 0.0)
+        return c.distance_weight * dist_term
 
 
 class Quad(_QuadBase):
