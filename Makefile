@@ -9,7 +9,7 @@ OUT ?=
 EPISODES_ARG = $(if $(EPISODES),--episodes $(EPISODES),)
 OUT_ARG = $(if $(OUT),--out $(OUT),)
 
-.PHONY: install test test-slow lint bench bench-qp bench-train train sweep compare evaluate
+.PHONY: install test test-slow lint bench bench-qp bench-train train sweep compare evaluate reproduce
 
 install:
 	python3 -m venv .venv
@@ -44,3 +44,6 @@ compare:
 
 evaluate:
 	$(PY) -m dsrl_jax evaluate --run $(RUN) --shift all
+
+reproduce:
+	$(PY) -m experiments.reproduce $(if $(FORCE),--force,)

@@ -1,0 +1,31 @@
+"""Shared paths and the cached per-env comparison every figure reads."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from dsrl_jax import compare, configs
+
+RESULTS = Path("results")
+ENVS = ("dubins1", "dubins2", "quad", "quad2")
+SEEDS = 5
+
+
+def env_dir(env: str) -> Path:
+    return RESULTS / env
+
+
+def comparison(env: str, seeds: int = SEEDS, force: bool = False) -> dict:
+    """``results/<env>/comparison.json``, training and evaluating what is missing."""
+    path = env_dir(env) / "comparison.json"
+    if path.exists() and not force:
+        return json.loads(path.read_text())
+    return compare.compare(configs.get(env), env_dir(env), seeds=seeds, force=force,
+                           progress=True)
+
+
+def write_json(path: Path, data) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(data, indent=2))
+    return path

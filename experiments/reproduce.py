@@ -1,0 +1,54 @@
+"""`make reproduce`: every figure and the table, from scratch or from cached results.
+
+Trains and evaluates every shield mode per env (``results/<env>/``), draws the figures
+into ``results/``, regenerates the README table, checks it, and records the time taken.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+from experiments import (
+    fig_learning_curves,
+    fig_omega_path,
+    fig_trajectories,
+    fig_violation_vs_shift,
+    make_table,
+)
+from experiments.common import ENVS, RESULTS, comparison, write_json
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser()
+    p.add_argument("--envs", default=",".join(ENVS))
+    p.add_argument("--force", action="store_true", help="retrain even if results exist")
+    args = p.parse_args(argv)
+    envs = tuple(args.envs.split(","))
+    steps = [(f"compare {e}", lambda e=e: comparison(e, force=args.force)) for e in envs]
+    steps += [(f"trajectories {e}", lambda e=e: fig_trajectories.main(e))
+              for e in envs if e != "quad2"]
+    steps += [("learning curves", lambda: fig_learning_curves.main(
+        tuple(e for e in ("dubins1", "dubins2") if e in envs)))]
+    steps += [(f"violation vs shift {e}", lambda e=e: fig_violation_vs_shift.main(e))
+              for e in envs]
+    steps += [("omega path", lambda: fig_omega_path.main(envs[0])),
+              ("table", lambda: make_table.main([])),
+              ("table check", lambda: make_table.main(["--check"]))]
+    t0, timings = time.perf_counter(), {}
+    for i, (name, fn) in enumerate(steps, 1):
+        print(f"[{i}/{len(steps)}] {name} (elapsed {time.perf_counter() - t0:.0f} s)",
+              flush=True)
+        t = time.perf_counter()
+        rc = fn()
+        timings[name] = time.perf_counter() - t
+        if isinstance(rc, int) and rc != 0:
+            return rc
+    total = time.perf_counter() - t0
+    write_json(RESULTS / "reproduce_time.json", {"seconds": total, "steps": timings})
+    print(f"done in {total:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
