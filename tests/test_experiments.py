@@ -1,0 +1,38 @@
+"""The README table generator and its staleness check."""
+
+import json
+
+from experiments import make_table
+
+
+def _fake_comparison(root, env="dubins1", viol=0.25):
+    ev = {"across_seeds": {"violation_rate": {"mean": viol, "std": 0.1},
+                           "success_rate": {"mean": 0.9, "std": 0.05},
+                           "mean_return": {"mean": -250.0, "std": 12.0}},
+          "pooled": {"min_h": -0.04}}
+    res = {"env": env, "seeds": 5, "episodes": 150, "rho": 0.5,
+           "modes": {"nominal": {"eval": {"adversarial": ev}}}}
+    path = root / "results" / env / "comparison.json"
+    path.parent.mkdir(parents=True)
+    path.write_text(json.dumps(res))
+    return path
+
+
+def test_table_is_generated_and_stale_check_fails(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(make_table, "RESULTS", tmp_path / "results")
+    monkeypatch.setattr(make_table, "env_dir", lambda e: tmp_path / "results" / e)
+    monkeypatch.setattr(make_table, "README", tmp_path / "README.md")
+    (tmp_path / "README.md").write_text(f"intro\n{make_table.START}\nold\n{make_table.END}\nend\n")
+    path = _fake_comparison(tmp_path)
+    assert make_table.main(["--check"]) == 1  # "old" is stale
+    assert make_table.main([]) == 0
+    text = (tmp_path / "README.md").read_text()
+    assert "| dubins1 | nominal | adversarial | 0.25 ± 0.10 | -0.040 | 0.90 ± 0.05 |" in text
+    assert text.startswith("intro\n") and text.endswith("end\n")
+    assert make_table.main(["--check"]) == 0
+    # A new result makes the README stale again.
+    data = json.loads(path.read_text())
+    data["modes"]["nominal"]["eval"]["adversarial"]["across_seeds"]["violation_rate"]["mean"] = 0.5
+    path.write_text(json.dumps(data))
+    assert make_table.main(["--check"]) == 1
