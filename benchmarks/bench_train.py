@@ -22,7 +22,11 @@ START, END = "<!-- bench-train:start -->", "<!-- bench-train:end -->"
 
 
 def measure(env: str, shield: str, seeds: int, episodes: int = 2) -> dict:
-    cfg = configs.get(env).override(shield=shield, warmup_steps=128, episodes=episodes)
+    # The reference size of the comparison: 2x64 MLPs, batch 128.
+    cfg = configs.get(env).override(shield=shield, warmup_steps=128, episodes=episodes,
+                                    **{"ddpg.actor_hidden": (64, 64),
+                                       "ddpg.critic_hidden": (64, 64),
+                                       "ddpg.batch_size": 128})
     fns = train.make_train_fns(cfg)
     state = jax.jit(jax.vmap(fns.init))(seed_keys(0, seeds))
     chunk = jax.jit(jax.vmap(fns.run_chunk, in_axes=(0, None, None)), static_argnums=2)
