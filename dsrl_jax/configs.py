@@ -162,7 +162,7 @@ def field_type(config: Config, dotted: str):
     return hints[field or section]
 
 
-# Tuned per env: see docs/method.md for how these were chosen. Shared by all:
+# Tuned per env (measured figures: tests/test_training_slow.py). Shared by all:
 # distance_power 1 (the paper's squared distance makes the pull vanish near
 # the goal, so policies stall short of the tolerance), noise 0.2, gradient
 # clip 10, actor lr 3e-4, and a critic wider than the actor (critic precision
@@ -176,17 +176,33 @@ _DEFAULTS: dict[str, dict[str, Any]] = {
         "ddpg": {"noise_std": 0.2, "grad_clip_norm": 10.0, "actor_lr": 3e-4,
                  "critic_hidden": (256, 256)},
     },
-    "dubins2": {},
+    # Second order: dt 0.1 over 100 steps (the same 10 s, kappa*dt = 0.1) halves
+    # the steps the value has to propagate over; gamma 0.98 and actor lr 1e-4
+    # against the late collapse seen at 3e-4; a wider start box (the obstacle
+    # still blocks the straight line from every start) for state coverage.
+    "dubins2": {
+        "episodes": 200,
+        "env": {"goal_tolerance": 0.3, "distance_power": 1.0, "dt": 0.1, "horizon": 100,
+                "start_spread": (0.3, 0.3, 0.3, 0.0, 0.0, 0.0)},
+        "ddpg": {"noise_std": 0.2, "grad_clip_norm": 10.0, "actor_lr": 1e-4, "gamma": 0.98,
+                 "critic_hidden": (256, 256)},
+    },
     # The goal is the cone's apex, on the barrier's boundary: the nominal
     # shield (blind to the prior's 0.03 m/s spread) lets the hovering quad
-    # graze h < 0 next to the apex; see the tuning notes in tests/test_training_slow.py.
+    # graze h < 0 next to the apex in most seeds (see tests/test_training_slow.py).
     "quad": {
         "episodes": 120,
         "env": {"distance_power": 1.0},
         "ddpg": {"noise_std": 0.2, "grad_clip_norm": 10.0, "actor_lr": 3e-4,
                  "critic_hidden": (128, 128)},
     },
-    "quad2": {},
+    # Not yet reliable (1 of 3 seeds learns; see the report in the slow tests).
+    "quad2": {
+        "episodes": 120,
+        "env": {"distance_power": 1.0},
+        "ddpg": {"noise_std": 0.2, "grad_clip_norm": 10.0, "actor_lr": 3e-4,
+                 "critic_hidden": (128, 128)},
+    },
 }
 
 
