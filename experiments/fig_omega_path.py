@@ -28,7 +28,8 @@ def main(env: str) -> None:
                 "omega": omegas.tolist()})
     out = RESULTS / f"fig_omega_path_{env}.png"
     omega_path(omegas, pol.env.disturbance_mean, pol.config.ball_radius,
-               f"{env}: learned ω per episode (circle = start, square = end)", out, dims=dims)
+               f"{env}: learned ω per episode\n(circle = first episode, square = last)", out,
+               dims=dims)
     print(f"wrote {out}")
 
 

@@ -45,7 +45,7 @@ def main(env: str) -> None:
                        (f"DSRL after {EARLY_EPISODES} episodes", early_dsrl(env)),
                        ("DSRL after convergence", load_policy(env_dir(env) / "dsrl"))):
         paths[label], bad[label] = path_of(pol, w)
-    title = (f"{env}: trajectories under the worst mean shift "
+    title = (f"{env}: trajectories under the worst mean shift\n"
              f"(|Δω| = {adv['size']:g}, seed 0)")
     out = RESULTS / f"fig_trajectories_{env}.png"
     if env.startswith("quad"):
