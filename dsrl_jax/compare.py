@@ -40,18 +40,24 @@ def compare(config: Config, out_dir, seeds: int = 5, modes=MODES, episodes_eval:
     return results
 
 
-def markdown_table(results: dict) -> str:
-    """env x mode x shift table: violation rate, min h, success rate, return (seed spread)."""
-    lines = [f"Env `{results['env']}`, {results['seeds']} seeds, shift size rho = "
-             f"{results['rho']:g} (beyond: 2 rho). Mean ± std over seeds.", "",
-             "| shield | shift | violation rate | min h | success rate | return |",
-             "|---|---|---|---|---|---|"]
+def table_rows(results: dict, prefix: str = "") -> list[str]:
+    """One Markdown row per (mode, shift): violation rate, min h, success, return."""
+    rows = []
     for mode, res in results["modes"].items():
         for shift, ev in res["eval"].items():
             a = ev["across_seeds"]
-            lines.append(
-                f"| {mode} | {shift} | {a['violation_rate']['mean']:.2f} ± "
+            rows.append(
+                f"| {prefix}{mode} | {shift} | {a['violation_rate']['mean']:.2f} ± "
                 f"{a['violation_rate']['std']:.2f} | {ev['pooled']['min_h']:.3f} | "
                 f"{a['success_rate']['mean']:.2f} ± {a['success_rate']['std']:.2f} | "
                 f"{a['mean_return']['mean']:.1f} ± {a['mean_return']['std']:.1f} |")
+    return rows
+
+
+def markdown_table(results: dict) -> str:
+    """mode x shift table: violation rate, min h, success rate, return (seed spread)."""
+    lines = [f"Env `{results['env']}`, {results['seeds']} seeds, shift size rho = "
+             f"{results['rho']:g} (beyond: 2 rho). Mean ± std over seeds.", "",
+             "| shield | shift | violation rate | min h | success rate | return |",
+             "|---|---|---|---|---|---|", *table_rows(results)]
     return "\n".join(lines) + "\n"

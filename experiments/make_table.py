@@ -11,6 +11,7 @@ import json
 import sys
 from pathlib import Path
 
+from dsrl_jax.compare import table_rows
 from experiments.common import ENVS, RESULTS, env_dir
 
 START, END = "<!-- results-table:start -->", "<!-- results-table:end -->"
@@ -28,14 +29,7 @@ def table(envs=ENVS) -> str:
         res = json.loads(path.read_text())
         notes.append(f"`{env}`: {res['seeds']} seeds, {res['episodes']} episodes, "
                      f"ρ = {res['rho']:g}")
-        for mode, r in res["modes"].items():
-            for shift, ev in r["eval"].items():
-                a = ev["across_seeds"]
-                lines.append(
-                    f"| {env} | {mode} | {shift} | {a['violation_rate']['mean']:.2f} ± "
-                    f"{a['violation_rate']['std']:.2f} | {ev['pooled']['min_h']:.3f} | "
-                    f"{a['success_rate']['mean']:.2f} ± {a['success_rate']['std']:.2f} | "
-                    f"{a['mean_return']['mean']:.1f} ± {a['mean_return']['std']:.1f} |")
+        lines += table_rows(res, prefix=f"{env} | ")
     header = ("Mean ± std over seeds; min h is the lowest barrier value over all evaluation "
               "episodes (negative = violated). " + "; ".join(notes) + ".")
     return header + "\n\n" + "\n".join(lines) + "\n"
