@@ -32,7 +32,13 @@ def test_grad_of_loss_matches_finite_differences_float64():
 @pytest.mark.slow
 def test_learned_omega_maximises_loss_over_the_ball(tmp_path):
     """Trained dsrl on dubins1 (one obstacle): omega is on the boundary, near the
-    best of 64 ring candidates, along the multiplier-weighted inward normal."""
+    best of 64 ring candidates, along the multiplier-weighted inward normal.
+
+    Measured on the 5 seeds of the default comparison run (one ascent step per
+    episode), 3 seeds meet both bounds and 2 lag (5-7% below the best candidate,
+    45-48 degrees off): omega tracks a policy that keeps changing. This test uses
+    two ascent steps per episode and base seed 0.
+    """
     cfg = configs.get("dubins1").override(shield="dsrl", episodes=100, omega_steps=2)
     run_dir = tmp_path / "dsrl"
     runner.run(cfg, run_dir, seeds=1, progress=False)
