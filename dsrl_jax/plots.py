@@ -99,7 +99,8 @@ def trajectories_cone(env, trajectories: dict, title: str, out):
     zz, tt = np.meshgrid(np.linspace(0, z_top, 30), np.linspace(0, 2 * np.pi, 60))
     rr = zz * np.tan(delta)
     gx, gy, gz = env.config.goal
-    ax.plot_surface(gx + rr * np.cos(tt), gy + rr * np.sin(tt), gz + zz, color="0.6",
+    ax_, ay_, az_ = env.config.apex
+    ax.plot_surface(ax_ + rr * np.cos(tt), ay_ + rr * np.sin(tt), az_ + zz, color="0.6",
                     alpha=0.18, linewidth=0)
     cone_label = f"glide-slope cone (δ = {np.degrees(delta):.0f}°)"
     ax.plot([], [], color="0.6", lw=6, alpha=0.4, label=cone_label)

@@ -260,3 +260,12 @@ def test_wrong_action_shape_fails_at_trace_time(name):
     with pytest.raises(ValueError, match="action must have shape"):
         batch = jnp.zeros((2, env.action_size))
         env.transition(state.pipeline_state, batch, jnp.zeros(env.state_size))
+
+
+def test_quad_cone_apex_below_the_landing_site():
+    env = envs.make("quad", cone_apex_depth=0.5)
+    np.testing.assert_allclose(env.barriers(jnp.zeros(3)), [0.25], rtol=1e-6)  # goal inside
+    np.testing.assert_allclose(env.barriers(jnp.array([0.0, 0.0, -0.5])), [0.0], atol=1e-7)
+    assert float(envs.make("quad").barriers(jnp.zeros(3))[0]) == 0.0  # the paper's apex
+    with pytest.raises(ValueError, match="cone_apex_depth"):
+        envs.make("quad", cone_apex_depth=-0.1)

@@ -52,6 +52,10 @@ class QuadConfig(EnvConfig):
             safe iff ``z >= cot(delta) * ||(x, y)||`` (for z >= 0).
         gravity: g in m/s^2.
         goal: landing site (x, y, z); the paper's x_f.
+        cone_apex_depth: how far below the landing site the cone's apex lies.
+            0 is the paper's cone (apex at the landing site, on the barrier's
+            boundary, where dh/dx vanishes); a positive depth puts the landing
+            site strictly inside the cone, as glide slopes are usually drawn.
         distance_weight: scale of ``R = -||r - r_f||^2`` (the paper's reward
             times this weight, which only rescales the critic's targets).
         distance_power: exponent of the goal distance in the reward; 2 is the
@@ -61,6 +65,7 @@ class QuadConfig(EnvConfig):
     cone_half_angle: float = math.pi / 4
     gravity: float = 9.81
     goal: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    cone_apex_depth: float = 0.0
     distance_weight: float = 0.1
     distance_power: float = 2.0
     start: tuple[float, ...] = (5.0, 0.0, 6.0)
@@ -86,8 +91,11 @@ class QuadConfig(EnvConfig):
             raise ValueError(f"distance_power must be > 0, got {self.distance_power}")
         if self.action_low[2] <= 0:
             raise ValueError("the vertical thrust bound action_low[2] must be > 0")
+        if not self.cone_apex_depth >= 0:
+            raise ValueError(f"cone_apex_depth must be >= 0, got {self.cone_apex_depth}")
         # The start box must lie inside the cone: its lowest, widest corner.
-        (px, py, pz), (sx, sy, sz) = self.start[:3], self.start_spread[:3]
+        px, py, pz = (s - a for s, a in zip(self.start[:3], self.apex, strict=True))
+        sx, sy, sz = self.start_spread[:3]
         r_max = math.hypot(abs(px) + sx, abs(py) + sy)
         if pz - sz <= r_max / math.tan(self.cone_half_angle):
             raise ValueError(
@@ -96,11 +104,18 @@ class QuadConfig(EnvConfig):
             )
 
 
+    @property
+    def apex(self) -> tuple[float, float, float]:
+        """The glide-slope cone's apex: ``cone_apex_depth`` below the goal."""
+        gx, gy, gz = self.goal
+        return (gx, gy, gz - self.cone_apex_depth)
+
+
 class _QuadBase(ControlAffineEnv):
     config: QuadConfig
 
     def barriers(self, x: jax.Array) -> jax.Array:
-        r = x[:3] - jnp.asarray(self.config.goal, x.dtype)
+        r = x[:3] - jnp.asarray(self.config.apex, x.dtype)
         m_gs = glide_slope_matrix(self.config.cone_half_angle).astype(x.dtype)
         return (r @ m_gs @ r)[None]
 
