@@ -38,6 +38,18 @@ def rk4_step(
     return x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
 
+def distance_term(offset: jax.Array, power: float) -> jax.Array:
+    """``||offset||^power`` with a finite gradient at 0 (sqrt(0)' would be inf).
+
+    ``power = 2`` is the paper's squared distance; 1 keeps a non-vanishing
+    pull at the goal.
+    """
+    sq = jnp.sum(offset**2)
+    if power == 2.0:
+        return sq
+    return jnp.where(sq > 0, jnp.where(sq > 0, sq, 1.0) ** (power / 2), 0.0)
+
+
 def _check_len(name: str, value: Sequence[float], n: int) -> None:
     if len(value) != n:
         raise ValueError(f"{name} must have length {n}, got {len(value)}: {value!r}")

@@ -9,7 +9,7 @@ import math
 import jax
 import jax.numpy as jnp
 
-from dsrl_jax.envs.base import ControlAffineEnv, EnvConfig
+from dsrl_jax.envs.base import ControlAffineEnv, EnvConfig, distance_term
 
 
 def rotation(theta: jax.Array) -> jax.Array:
@@ -87,12 +87,8 @@ class _DubinsBase(ControlAffineEnv):
 
     def _position_cost(self, x: jax.Array) -> jax.Array:
         c = self.config
-        sq = jnp.sum(self._goal_offset(x) ** 2)
-        if c.distance_power == 2.0:
-            dist_term = sq
-        else:  # safe at the goal itself: d/dx sqrt(0) would be inf
-            dist_term = jnp.where(sq > 0, jnp.where(sq > 0, sq, 1.0) ** (c.distance_power / 2), 0.0)
-        return c.distance_weight * dist_term + c.step_penalty
+        return c.distance_weight * distance_term(self._goal_offset(x), c.distance_power) + \
+            c.step_penalty
 
 
 @dataclasses.dataclass(frozen=True)

@@ -19,7 +19,7 @@ import math
 import jax
 import jax.numpy as jnp
 
-from dsrl_jax.envs.base import ControlAffineEnv, EnvConfig
+from dsrl_jax.envs.base import ControlAffineEnv, EnvConfig, distance_term
 
 
 def thrust_to_attitude(v: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -131,12 +131,8 @@ class _QuadBase(ControlAffineEnv):
 
     def _cost(self, x):
         c = self.config
-        sq = jnp.sum((x[:3] - jnp.asarray(c.goal, x.dtype)) ** 2)
-        if c.distance_power == 2.0:
-            dist_term = sq
-        else:  # safe at the goal itself: d/dx sqrt(0) would be inf
-            dist_term = jnp.where(sq > 0, jnp.where(sq > 0, sq, 1.0) ** (c.distance_power / 2), 0.0)
-        return c.distance_weight * dist_term
+        offset = x[:3] - jnp.asarray(c.goal, x.dtype)
+        return c.distance_weight * distance_term(offset, c.distance_power)
 
 
 class Quad(_QuadBase):
