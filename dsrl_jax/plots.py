@@ -16,6 +16,18 @@ def _pyplot():
     return plt
 
 
+def _finish(plt, fig, ax, title: str, out, legend_loc="best", grid=True, title_size=9):
+    """The tail every figure shares: title, legend, grid, tight layout, save, close."""
+    ax.set_title(title, fontsize=title_size)
+    ax.legend(fontsize=7, loc=legend_loc)
+    if grid:
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out)
+    plt.close(fig)
+    return Path(out)
+
+
 def learning_curve(run_dir, out=None) -> Path:
     """Mean and min-max spread over seeds of the evaluation and training returns."""
     from dsrl_jax.runner import read_metrics
@@ -37,14 +49,9 @@ def learning_curve(run_dir, out=None) -> Path:
                         alpha=0.2, label=f"{label} (min-max over seeds)")
     ax.set_xlabel("episode")
     ax.set_ylabel("episode return (reward units)")
-    ax.set_title(f"Learning curve: {run_dir.name}")
-    ax.legend(fontsize=7, loc="lower right")
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
     out = Path(out) if out else run_dir / "learning_curve.png"
-    fig.savefig(out)
-    plt.close(fig)
-    return out
+    return _finish(plt, fig, ax, f"Learning curve: {run_dir.name}", out, "lower right",
+                   title_size=None)
 
 
 def _draw_obstacles(ax, env):
@@ -80,13 +87,7 @@ def trajectories_2d(env, trajectories: dict, title: str, out, violations: dict |
     ax.set_aspect("equal")
     ax.set_xlabel("x position (m)")
     ax.set_ylabel("y position (m)")
-    ax.set_title(title, fontsize=9)
-    ax.legend(fontsize=7, loc="upper left")
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(out)
-    plt.close(fig)
-    return Path(out)
+    return _finish(plt, fig, ax, title, out, "upper left")
 
 
 def trajectories_cone(env, trajectories: dict, title: str, out):
@@ -117,12 +118,7 @@ def trajectories_cone(env, trajectories: dict, title: str, out):
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_zlabel("altitude z (m)")
-    ax.set_title(title, fontsize=9)
-    ax.legend(fontsize=7, loc="upper left")
-    fig.tight_layout()
-    fig.savefig(out)
-    plt.close(fig)
-    return Path(out)
+    return _finish(plt, fig, ax, title, out, "upper left", grid=False)
 
 
 def violation_vs_shift(curves: dict, rho: float, title: str, out):
@@ -138,13 +134,7 @@ def violation_vs_shift(curves: dict, rho: float, title: str, out):
     ax.set_xlabel("shift of the disturbance mean, worst direction (units of ω)")
     ax.set_ylabel("violation rate (episodes)")
     ax.set_ylim(-0.03, 1.03)
-    ax.set_title(title, fontsize=9)
-    ax.legend(fontsize=7)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(out)
-    plt.close(fig)
-    return Path(out)
+    return _finish(plt, fig, ax, title, out)
 
 
 def omega_path(omegas, centre, radius, title: str, out, dims=(0, 1)):
@@ -167,10 +157,4 @@ def omega_path(omegas, centre, radius, title: str, out, dims=(0, 1)):
     ax.set_ylim(c[1] - 1.3 * radius, c[1] + 1.3 * radius)
     ax.set_xlabel(f"ω component {dims[0]} (m/s)")
     ax.set_ylabel(f"ω component {dims[1]} (m/s)")
-    ax.set_title(title, fontsize=9)
-    ax.legend(fontsize=7, loc="lower left")
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(out)
-    plt.close(fig)
-    return Path(out)
+    return _finish(plt, fig, ax, title, out, "lower left")
