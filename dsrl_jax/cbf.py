@@ -42,7 +42,9 @@ def first_order_terms(env, x: jax.Array, omega: jax.Array, k1) -> jax.Array:
     return lie + k1 * h
 
 
-def constraint_rows(env, x: jax.Array, omega: jax.Array, kappa) -> tuple[jax.Array, jax.Array]:
+def constraint_rows(
+    env, x: jax.Array, omega: jax.Array, kappa, discretisation: bool = True
+) -> tuple[jax.Array, jax.Array]:
     """Rows ``(A, b)`` with ``A @ u + b >= 0`` enforcing every barrier of ``env``.
 
     Args:
@@ -51,6 +53,9 @@ def constraint_rows(env, x: jax.Array, omega: jax.Array, kappa) -> tuple[jax.Arr
         x: physical state (n,).
         omega: disturbance estimate w_hat (n,) that the rows account for.
         kappa: scalar class-K gain, or a pair (k1, k2) for relative degree 2.
+        discretisation: subtract the env's ``discretisation_margin`` (the
+            bound on the zero-order-hold step's higher-order terms; zero
+            for envs that define none).
 
     Returns:
         ``A`` (k, m) and ``b`` (k,), differentiable in ``x``, ``omega`` and
@@ -84,6 +89,8 @@ def constraint_rows(env, x: jax.Array, omega: jax.Array, kappa) -> tuple[jax.Arr
     branch = {r: i for i, r in enumerate(sorted(set(degrees)))}
     A = jnp.stack([rows_a[branch[r]][j] for j, r in enumerate(degrees)])
     b = jnp.stack([rows_b[branch[r]][j] for j, r in enumerate(degrees)])
+    if discretisation:
+        b = b - env.discretisation_margin(x, omega).astype(b.dtype)
     return A, b
 
 

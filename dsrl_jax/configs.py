@@ -187,12 +187,13 @@ _DEFAULTS: dict[str, dict[str, Any]] = {
         "ddpg": {"noise_std": 0.2, "grad_clip_norm": 10.0, "actor_lr": 1e-4, "gamma": 0.98,
                  "critic_hidden": (256, 256)},
     },
-    # The goal is the cone's apex, on the barrier's boundary: the nominal
-    # shield (blind to the prior's 0.03 m/s spread) lets the hovering quad
-    # graze h < 0 next to the apex in most seeds (see tests/test_training_slow.py).
+    # The cone's apex 0.5 m below the landing site: with the apex at the goal
+    # (the paper's drawing) the goal lies on the barrier's boundary, where
+    # dh/dx = 0 and the discrete-time margin makes the row infeasible, so
+    # the quad cannot get within the tolerance (success 1/0/0 measured).
     "quad": {
         "episodes": 120,
-        "env": {"distance_power": 1.0},
+        "env": {"distance_power": 1.0, "cone_apex_depth": 0.5},
         "ddpg": {"noise_std": 0.2, "grad_clip_norm": 10.0, "actor_lr": 3e-4,
                  "critic_hidden": (128, 128)},
     },

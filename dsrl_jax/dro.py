@@ -95,14 +95,17 @@ def robust_rows(env, x, center, kappa, radius, inner_steps: int = 8):
     envs the rows use ``A`` at the per-row worst w.
     """
     degrees = tuple(env.relative_degrees)
-    A_c, b_c = cbf.constraint_rows(env, x, center, kappa)
-    row_b = lambda w: cbf.constraint_rows(env, x, w, kappa)[1]  # noqa: E731
+    # The env's discretisation margin is not affine in w; it is taken at its
+    # own worst case over the ball (``radius``) and subtracted at the end.
+    margin = env.discretisation_margin(x, center, radius)
+    A_c, b_c = cbf.constraint_rows(env, x, center, kappa, discretisation=False)
+    row_b = lambda w: cbf.constraint_rows(env, x, w, kappa, discretisation=False)[1]  # noqa: E731
     jac = jax.jacfwd(row_b)(center)  # (k, n)
     gnorm = jnp.linalg.norm(jac, axis=-1)
     safe = jnp.where(gnorm > 0, gnorm, 1.0)
     worst = center[None, :] - radius * jac / safe[:, None]  # first-order worst per row
     if all(r == 1 for r in degrees):
-        return A_c, b_c - radius * gnorm
+        return A_c, b_c - radius * gnorm - margin
 
     def refine(j, w_j):
         def body(_, w):
@@ -113,7 +116,8 @@ def robust_rows(env, x, center, kappa, radius, inner_steps: int = 8):
 
     k = len(degrees)
     worst = jax.vmap(refine)(jnp.arange(k), worst)
-    rows = jax.vmap(lambda j, w: tuple(r[j] for r in cbf.constraint_rows(env, x, w, kappa)))
+    rows = jax.vmap(lambda j, w: tuple(
+        r[j] for r in cbf.constraint_rows(env, x, w, kappa, discretisation=False)))
     A_w, b_w = rows(jnp.arange(k), worst)
     first_order = b_c - radius * gnorm
     # Degree-1 rows: the closed form is exact. Degree-2 rows: the smaller of
@@ -121,4 +125,4 @@ def robust_rows(env, x, center, kappa, radius, inner_steps: int = 8):
     is_one = jnp.asarray([r == 1 for r in degrees])
     b = jnp.where(is_one, first_order, jnp.minimum(b_w, first_order))
     A = jnp.where(is_one[:, None], A_c, A_w)
-    return A, b
+    return A, b - margin

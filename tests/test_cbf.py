@@ -58,7 +58,8 @@ def test_rows_match_hand_derivation(name):
     with jax.enable_x64(True):
         for _ in range(20):
             x, w = _random_state(env, rng), rng.normal(scale=0.3, size=env.state_size)
-            A, b = cbf.constraint_rows(env, jnp.asarray(x), jnp.asarray(w), (k1, k2))
+            A, b = cbf.constraint_rows(env, jnp.asarray(x), jnp.asarray(w), (k1, k2),
+                                       discretisation=False)
             a_ref, b_ref = hand_rows(name, env, x, w, k1, k2)
             np.testing.assert_allclose(A[0], a_ref, rtol=1e-12, atol=1e-12)
             np.testing.assert_allclose(b[0], b_ref, rtol=1e-12, atol=1e-12)
@@ -143,3 +144,63 @@ def test_bad_shapes_and_kappa():
         cbf.constraint_rows(env, jnp.zeros(4), jnp.zeros(3), 1.0)
     with pytest.raises(ValueError, match="kappa"):
         cbf.constraint_rows(env, jnp.zeros(3), jnp.zeros(3), (1.0, 2.0, 3.0))
+
+
+def _cone_states(env, rng, count):
+    """States inside the cone, many of them close to its surface."""
+    c = env.config
+    cot = 1.0 / math.tan(c.cone_half_angle)
+    z = rng.uniform(0.2, 6.0, size=count)
+    radius = z / cot * rng.uniform(0.7, 1.0, size=count)
+    angle = rng.uniform(0, 2 * np.pi, size=count)
+    return np.stack([radius * np.cos(angle), radius * np.sin(angle), z], axis=1)
+
+
+def test_quad_margin_is_the_stated_bound():
+    env = envs.make("quad", action_low=(-2.0, -1.0, 7.0), action_high=(1.5, 2.5, 12.0),
+                    cone_half_angle=0.8, dt=0.04)
+    w = jnp.array([0.3, -0.2, 0.1])
+    cot2 = 1.0 / math.tan(0.8) ** 2
+    reach_x, reach_y = max(abs(-2.0 + 0.3), abs(1.5 + 0.3)), max(abs(-1.0 - 0.2), abs(2.5 - 0.2))
+    expected = 0.04 * cot2 * (reach_x**2 + reach_y**2)
+    x = jnp.array([1.0, 0.5, 4.0])
+    np.testing.assert_allclose(env.discretisation_margin(x, w), [expected], rtol=1e-6)
+    widened = 0.04 * cot2 * ((reach_x + 0.1) ** 2 + (reach_y + 0.1) ** 2)
+    np.testing.assert_allclose(env.discretisation_margin(x, w, 0.1), [widened], rtol=1e-6)
+    _, b = cbf.constraint_rows(env, x, w, 1.0)
+    _, b_cont = cbf.constraint_rows(env, x, w, 1.0, discretisation=False)
+    np.testing.assert_allclose(b_cont - b, [expected], rtol=1e-5)
+    off = envs.make("quad", discrete_time_margin=False)
+    np.testing.assert_allclose(off.discretisation_margin(x, w), [0.0])
+
+
+@pytest.mark.parametrize("margin", [True, False])
+def test_quad_rows_give_discrete_time_safety_only_with_the_margin(margin):
+    """A satisfied row must imply h(x+) >= (1 - k dt) h(x) for the real step.
+
+    Without the margin the continuous-time row is not enough (this is what
+    let trained quads graze h < 0); with it the implication is exact.
+    """
+    env = envs.make("quad", discrete_time_margin=margin, dt=0.1)
+    rng = np.random.default_rng(3)
+    kappa = 1.0
+    with jax.enable_x64(True):
+        xs = _cone_states(env, rng, 4000)
+        lo, hi = np.asarray(env.config.action_low), np.asarray(env.config.action_high)
+        us = rng.uniform(lo, hi, size=(4000, 3))
+        ws = rng.normal(scale=0.1, size=(4000, 3))
+
+        def check(x, u, w):
+            A, b = cbf.constraint_rows(env, x, w, kappa)
+            x_next = env.transition(x, u, w)
+            slack = env.barriers(x_next)[0] - (1 - kappa * env.dt) * env.barriers(x)[0]
+            return A[0] @ u + b[0], slack
+
+        row, slack = jax.vmap(check)(jnp.asarray(xs), jnp.asarray(us), jnp.asarray(ws))
+        held = np.asarray(row) >= 0
+        assert held.sum() > 1000
+        worst = float(np.asarray(slack)[held].min())
+    if margin:
+        assert worst >= -1e-9
+    else:
+        assert worst < -1e-3

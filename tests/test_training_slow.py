@@ -5,19 +5,13 @@ default disturbance prior) through ``runner.run``, exactly as
 ``python -m dsrl_jax train --env E --seeds 3`` does, and checks the
 final-window figures of ``summary.json``: evaluation success on every seed
 (>= 90%, or >= 90% in the mean with no seed below 70%), no barrier violation
-in evaluation, and a return far above that of a uniformly random (shielded)
+in evaluation or training, and a return far above that of a uniformly random (shielded)
 policy measured here. Run with ``pytest -m slow``; CI runs them.
 
 Envs whose default does not meet the target yet are skipped, with the
 measured figures in the reason (see issue 4's notes):
 
 - dubins2: success 0.90 / 0.80 / 0.95 (mean 0.88), no violations.
-- quad: success 1.0 on every seed, but the evaluation violates h >= 0 in
-  33-92% of the episodes: the goal is the cone's apex, on the barrier's
-  boundary, and the hovering quad grazes h < 0 (by ~1e-3) next to it, where
-  the prior's 0.03 m/s spread, unmodelled by the nominal shield, dominates
-  (smaller kappa delays it but also stops the approach: with kappa 0.5 still
-  25-100%; the dsrl shield at rho 0.35 keeps the quad away from the apex).
 - quad2: 1 of 3 seeds learns (success 1.0 / 0 / 0), violations up to 33%.
 """
 
@@ -66,7 +60,8 @@ def check_learns(name, tmp_path):
               f"(random policy {random_return:.1f})")
     assert np.all(success >= 0.9) or (success.mean() >= 0.9 and success.min() >= 0.7), report
     assert np.all(violation == 0.0), report
-    assert summary["train_violations_per_episode"]["mean"] >= 0.0
+    # Zero violations in training too (exploration noise included).
+    assert np.all(np.asarray(summary["train_violations_per_episode"]["per_seed"]) == 0), report
     # "Far above": the learned return's cost is at most 40% of the random one's.
     assert random_return < 0 and np.all(returns > 0.4 * random_return), report
 
@@ -83,8 +78,6 @@ def test_dubins2_default_learns_safely(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.skip(reason="known shortfall (issue 4): quad nominal shield grazes h < 0 at the "
-                  "apex in 33-92% of eval episodes")
 def test_quad_default_learns_safely(tmp_path):
     check_learns("quad", tmp_path)
 

@@ -178,6 +178,20 @@ class ControlAffineEnv(Env, abc.ABC):
     def goal_distance(self, x: jax.Array) -> jax.Array:
         """Distance to the goal used for the success criterion (metres)."""
 
+    def discretisation_margin(self, x: jax.Array, omega: jax.Array, radius=0.0) -> jax.Array:
+        """Per-barrier amount (k,) subtracted from the rows' ``b``.
+
+        The rows are the continuous-time CBF condition, but the plant is
+        stepped with a zero-order hold over ``dt``: the step's higher-order
+        terms can cross ``h = 0`` while the row holds. An env that can bound
+        them returns the bound here, so that a satisfied row implies
+        ``h(x_{k+1}) >= (1 - k1 dt) h(x_k)`` whenever the rows' disturbance
+        is the true one; ``radius`` widens the bound to every disturbance
+        within that distance of ``omega`` (the robust shield). Default: 0.
+        """
+        del x, omega, radius
+        return jnp.zeros((self.num_barriers,), jnp.float32)
+
     # ----- derived functional pieces ---------------------------------------
     @property
     def dt(self) -> float:

@@ -60,6 +60,11 @@ class QuadConfig(EnvConfig):
             times this weight, which only rescales the critic's targets).
         distance_power: exponent of the goal distance in the reward; 2 is the
             paper's ``||r - r_f||^2``, 1 keeps a non-vanishing pull at the goal.
+        discrete_time_margin: tighten the first-order quad's row by the exact
+            bound on the step's second-order term (see
+            ``Quad.discretisation_margin``), so the zero-order-hold plant
+            keeps ``h >= 0`` and not only its continuous-time model. False
+            gives the paper's continuous-time row.
     """
 
     cone_half_angle: float = math.pi / 4
@@ -68,6 +73,7 @@ class QuadConfig(EnvConfig):
     cone_apex_depth: float = 0.0
     distance_weight: float = 0.1
     distance_power: float = 2.0
+    discrete_time_margin: bool = True
     start: tuple[float, ...] = (5.0, 0.0, 6.0)
     start_spread: tuple[float, ...] = (0.2, 0.2, 0.2)
     goal_tolerance: float = 0.3
@@ -150,6 +156,27 @@ class Quad(_QuadBase):
 
     def reward(self, x, u, x_next):
         return -self._cost(x_next)
+
+    def discretisation_margin(self, x, omega, radius=0.0):
+        """``dt cot^2(delta) max ||d_xy||^2`` over the action box.
+
+        The velocity ``d = u - g e_z + w`` is constant over a step, so the
+        step is exact, ``r+ = r + dt d``, and for ``h = r^T M r``:
+        ``h(r+) = h + dt 2 r^T M d + dt^2 d^T M d`` with
+        ``d^T M d >= -cot^2(delta) ||d_xy||^2``. A row
+        ``2 r^T M d + k1 h >= dt cot^2(delta) max ||d_xy||^2`` therefore gives
+        ``h(r+) >= (1 - k1 dt) h``. The maximum over the box is per
+        component, ``max(|lo_i + w_i|, |hi_i + w_i|) + radius``.
+        """
+        del x
+        c = self.config
+        if not c.discrete_time_margin:
+            return jnp.zeros((1,), omega.dtype)
+        lo = jnp.asarray(c.action_low[:2], omega.dtype) + omega[:2]
+        hi = jnp.asarray(c.action_high[:2], omega.dtype) + omega[:2]
+        reach = jnp.maximum(jnp.abs(lo), jnp.abs(hi)) + radius
+        cot2 = 1.0 / math.tan(c.cone_half_angle) ** 2
+        return (c.dt * cot2 * jnp.sum(reach**2))[None]
 
 
 @dataclasses.dataclass(frozen=True)
