@@ -76,6 +76,25 @@ def test_robust_rows_equal_brute_force_minimum_for_degree_one():
         np.testing.assert_allclose(A, cbf.constraint_rows(env, x, centre, 1.0)[0])
 
 
+def test_robust_rows_keep_the_quad_margin_a_lower_bound():
+    """With the quad's discretisation margin (not affine in w) the robust row
+    must still lower-bound every row of the ball, within its margin's slack."""
+    env = envs.make("quad")
+    rng = np.random.default_rng(4)
+    rho = 0.3
+    x = jnp.array([2.0, 1.0, 4.0])
+    centre = jnp.array([0.05, -0.02, 0.0])
+    _, b = dro.robust_rows(env, x, centre, 1.0, rho)
+    d = rng.normal(size=(50_000, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    ws = centre + rho * jnp.asarray(d, jnp.float32)
+    bs = jax.vmap(lambda w: cbf.constraint_rows(env, x, w, 1.0)[1])(ws)
+    assert float(b[0]) <= float(bs.min()) + 1e-5
+    # Tight up to the margin's envelope: the margin's widening is its only slack.
+    slack = env.discretisation_margin(x, centre, rho) - env.discretisation_margin(x, centre)
+    assert float(bs.min()) - float(b[0]) <= float(slack[0]) + 1e-3
+
+
 def test_robust_rows_degree_two_is_a_lower_bound():
     env = envs.make("dubins2")
     x = jnp.array([1.0, 0.8, 0.2, 0.5, 0.4, 0.0])
