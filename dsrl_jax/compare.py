@@ -7,6 +7,7 @@ from pathlib import Path
 
 from dsrl_jax import evaluate, runner
 from dsrl_jax.configs import Config
+from dsrl_jax.policy import load_policy
 from dsrl_jax.shield import MODES
 
 
@@ -30,10 +31,10 @@ def compare(config: Config, out_dir, seeds: int = 5, modes=MODES, episodes_eval:
             runner.run(None if resume else mode_config, run_dir, seeds=seeds, resume=resume,
                        force=force, progress=progress)
         summary = json.loads((run_dir / "summary.json").read_text())
-        evals = {}
+        evals, policy = {}, load_policy(run_dir)
         for shift in evaluate.SHIFTS:
             log(f"[{mode}] evaluating under {shift} shift")
-            evals[shift] = evaluate.evaluate_run(run_dir, shift, episodes_eval)
+            evals[shift] = evaluate.evaluate_run(run_dir, shift, episodes_eval, policy)
         results["modes"][mode] = {"train": summary, "eval": evals}
     (out_dir / "comparison.json").write_text(json.dumps(results, indent=2))
     (out_dir / "comparison.md").write_text(markdown_table(results))

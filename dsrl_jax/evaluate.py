@@ -158,11 +158,15 @@ def evaluate(policy, shift: str, episodes: int = 32, key=None, directions: int =
             "across_seeds": across}
 
 
-def evaluate_run(run_dir, shift: str, episodes: int = 32) -> dict:
-    """Evaluate a run folder and write ``run_dir/eval-<shift>.json``."""
+def evaluate_run(run_dir, shift: str, episodes: int = 32, policy=None) -> dict:
+    """Evaluate a run folder and write ``run_dir/eval-<shift>.json``.
+
+    Pass the run's already loaded ``policy`` to reuse its compiled rollout
+    across shifts (a fresh load compiles again).
+    """
     from dsrl_jax.policy import load_policy
 
-    result = evaluate(load_policy(run_dir), shift, episodes)
+    result = evaluate(load_policy(run_dir) if policy is None else policy, shift, episodes)
     path = Path(run_dir) / f"eval-{shift}.json"
     path.write_text(json.dumps(result, indent=2))
     return result
