@@ -132,7 +132,7 @@ def parser() -> argparse.ArgumentParser:
         t.add_argument("--resume", default=None, metavar="DIR", help="continue a run folder")
         t.add_argument("--force", action="store_true", help="overwrite an existing --out")
         t.add_argument("--quiet", action="store_true", help="no progress bar")
-        t.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
+        t.add_argument("--set", nargs="*", action="extend", default=[], metavar="FIELD=VALUE",
                        help="config overrides, e.g. ddpg.actor_lr=3e-4 env.dt=0.02")
         t.set_defaults(func=_train)
     e = sub.add_parser("evaluate", help="evaluate a run folder under a distribution shift")
@@ -148,7 +148,7 @@ def parser() -> argparse.ArgumentParser:
     c.add_argument("--out", required=True)
     c.add_argument("--force", action="store_true", help="retrain modes that already finished")
     c.add_argument("--quiet", action="store_true")
-    c.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE")
+    c.add_argument("--set", nargs="*", action="extend", default=[], metavar="FIELD=VALUE")
     c.set_defaults(func=_compare)
     return p
 

@@ -196,3 +196,14 @@ def test_cli_refuses_existing_out(tmp_path, capsys):
     (tmp_path / "run" / "x").write_text("")
     assert cli.main(["train", "--out", str(tmp_path / "run"), "--episodes", "2"]) == 2
     assert "--force" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv", [
+    ["--set", "episodes=7", "--set", "env.dt=0.1", "--set", "ddpg.gamma=0.9"],
+    ["--set", "episodes=7", "env.dt=0.1", "ddpg.gamma=0.9"],
+])
+def test_cli_overrides_accumulate(argv):
+    """Repeated --set flags add up (they used to keep only the last one)."""
+    args = cli.parser().parse_args(["train", "--env", "quad", *argv])
+    config = cli.build_config(args.env, args.shield, args.episodes, args.set)
+    assert (config.episodes, config.env_config.dt, config.ddpg.gamma) == (7, 0.1, 0.9)
