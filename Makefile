@@ -2,7 +2,7 @@ PY ?= .venv/bin/python
 ENV ?= dubins1
 SEEDS ?= 3
 COMPARE_SEEDS ?= 5
-SHIELD ?= nominal
+SHIELD ?= dsrl
 EPISODES ?=
 OUT ?=
 

@@ -83,6 +83,11 @@ class DDPGConfig:
         grad_clip_norm: Global-norm gradient clip for both nets; None = off.
         actor_grad_through_shield: Actor loss -Q(s, shield(x, mu(s))) with the
             gradient through the shield; if False, plain DDPG -Q(s, mu(s)).
+        lr_decay_updates: Decay both learning rates linearly to
+            ``lr_final_scale`` times their value over this many updates, then
+            hold (0: constant rates). A small late rate keeps the final policy
+            from drifting off a solution it has found.
+        lr_final_scale: Final fraction of the learning rates, in (0, 1].
     """
 
     actor_hidden: tuple[int, ...] = (64, 64)
@@ -98,6 +103,8 @@ class DDPGConfig:
     ou_sigma: float = 0.2
     grad_clip_norm: float | None = None
     actor_grad_through_shield: bool = True
+    lr_decay_updates: int = 0
+    lr_final_scale: float = 0.1
 
     def __post_init__(self):
         def bad(name, why):
@@ -132,6 +139,11 @@ class DDPGConfig:
             bad("ou_theta", "must lie in (0, 1]")
         if self.grad_clip_norm is not None and not self.grad_clip_norm > 0:
             bad("grad_clip_norm", "must be > 0 or None")
+        if (isinstance(self.lr_decay_updates, bool) or not isinstance(self.lr_decay_updates, int)
+                or self.lr_decay_updates < 0):
+            bad("lr_decay_updates", "must be an int >= 0")
+        if not 0 < self.lr_final_scale <= 1:
+            bad("lr_final_scale", "must lie in (0, 1]")
 
 
 @struct.dataclass
@@ -149,8 +161,11 @@ class DDPGState:
     action_high: tuple[float, ...] = struct.field(pytree_node=False, default=())
 
 
-def _optimizer(lr: float, clip: float | None) -> optax.GradientTransformation:
+def _optimizer(lr: float, config: DDPGConfig) -> optax.GradientTransformation:
+    if config.lr_decay_updates > 0:
+        lr = optax.linear_schedule(lr, lr * config.lr_final_scale, config.lr_decay_updates)
     adam = optax.adam(lr)
+    clip = config.grad_clip_norm
     return adam if clip is None else optax.chain(optax.clip_by_global_norm(clip), adam)
 
 
@@ -200,8 +215,8 @@ def ddpg_init(
         critic_params=critic_params,
         target_actor_params=copy(actor_params),
         target_critic_params=copy(critic_params),
-        actor_opt_state=_optimizer(config.actor_lr, config.grad_clip_norm).init(actor_params),
-        critic_opt_state=_optimizer(config.critic_lr, config.grad_clip_norm).init(critic_params),
+        actor_opt_state=_optimizer(config.actor_lr, config).init(actor_params),
+        critic_opt_state=_optimizer(config.critic_lr, config).init(critic_params),
         step=jnp.zeros((), jnp.int32),
         action_low=low,
         action_high=high,
@@ -356,8 +371,8 @@ def ddpg_update(
         (all losses and gradients finite).
     """
     del key
-    actor_opt = _optimizer(config.actor_lr, config.grad_clip_norm)
-    critic_opt = _optimizer(config.critic_lr, config.grad_clip_norm)
+    actor_opt = _optimizer(config.actor_lr, config)
+    critic_opt = _optimizer(config.critic_lr, config)
 
     (c_loss, (q, y)), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
         state.critic_params, state, batch, config, shield_fn

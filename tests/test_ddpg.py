@@ -410,3 +410,24 @@ def test_config_defaults_and_grad_clip():
     assert jax.tree.structure(state.critic_opt_state) != jax.tree.structure(
         STATE.critic_opt_state
     )
+
+
+def test_linear_lr_decay_reaches_its_final_scale_and_holds():
+    """With a constant gradient Adam's step is the learning rate itself, so the
+    steps read the schedule: linear from lr to lr * scale over the decay, then flat."""
+    from dsrl_jax.ddpg import _optimizer
+
+    cfg = DDPGConfig(lr_decay_updates=10, lr_final_scale=0.1)
+    opt = _optimizer(1e-2, cfg)
+    params = jnp.zeros(2)
+    state = opt.init(params)
+    steps = []
+    for _ in range(15):
+        updates, state = opt.update(jnp.ones(2), state, params)
+        steps.append(-float(updates[0]))
+    expected = [1e-2 * (1 - 0.9 * min(k, 10) / 10) for k in range(15)]
+    np.testing.assert_allclose(steps, expected, rtol=1e-4)
+    with pytest.raises(ValueError, match="lr_final_scale"):
+        DDPGConfig(lr_final_scale=0.0)
+    with pytest.raises(ValueError, match="lr_decay_updates"):
+        DDPGConfig(lr_decay_updates=-1)
