@@ -179,9 +179,11 @@ _DEFAULTS: dict[str, dict[str, Any]] = {
     # Second order: dt 0.1 over 100 steps (the same 10 s, kappa*dt = 0.1) halves
     # the steps the value has to propagate over; gamma 0.98 and actor lr 1e-4
     # against the late collapse seen at 3e-4; a wider start box (the obstacle
-    # still blocks the straight line from every start) for state coverage.
+    # still blocks the straight line from every start) for state coverage;
+    # 300 episodes (measured, 3 seeds: success 0.77/1.0/1.0; at 200 episodes
+    # 0.90/0.80/0.95; a linear lr decay gave 1.0/0.97/0.70).
     "dubins2": {
-        "episodes": 200,
+        "episodes": 300,
         "env": {"goal_tolerance": 0.3, "distance_power": 1.0, "dt": 0.1, "horizon": 100,
                 "start_spread": (0.3, 0.3, 0.3, 0.0, 0.0, 0.0)},
         "ddpg": {"noise_std": 0.2, "grad_clip_norm": 10.0, "actor_lr": 1e-4, "gamma": 0.98,

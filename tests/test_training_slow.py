@@ -11,7 +11,6 @@ policy measured here. Run with ``pytest -m slow``; CI runs them.
 Envs whose default does not meet the target yet are skipped, with the
 measured figures in the reason (see issue 4's notes):
 
-- dubins2: success 0.90 / 0.80 / 0.95 (mean 0.88), no violations.
 - quad2: 1 of 3 seeds learns (success 1.0 / 0 / 0), violations up to 33%.
 """
 
@@ -72,7 +71,6 @@ def test_dubins1_default_learns_safely(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.skip(reason="known shortfall (issue 4): dubins2 default success 0.90/0.80/0.95")
 def test_dubins2_default_learns_safely(tmp_path):
     check_learns("dubins2", tmp_path)
 
