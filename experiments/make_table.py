@@ -18,10 +18,41 @@ START, END = "<!-- results-table:start -->", "<!-- results-table:end -->"
 README = Path("README.md")
 
 
+def _rate(res, mode, shift, name="violation_rate") -> float | None:
+    try:
+        return res["modes"][mode]["eval"][shift]["across_seeds"][name]["mean"]
+    except KeyError:
+        return None
+
+
+def claims(res) -> str:
+    """The paper's claim, checked on one comparison (issue 5's targets), one line."""
+    v = {m: _rate(res, m, "adversarial") for m in ("nominal", "dsrl", "robust")}
+    s = {m: _rate(res, m, "adversarial", "success_rate") for m in ("dsrl", "robust")}
+    if None in v.values() or None in s.values():
+        return f"- `{res['env']}`: incomplete comparison (needs nominal, dsrl and robust)."
+    no_shift = [m for m in ("nominal", "dsrl", "robust") if _rate(res, m, "nominal") > 0]
+
+    def mark(ok):
+        return "met" if ok else "**not met**"
+
+    return (
+        f"- `{res['env']}` under the adversarial shift: dsrl violates in {v['dsrl']:.0%} with "
+        f"{s['dsrl']:.0%} success (target ≤ 2% and ≥ 90%: "
+        f"{mark(v['dsrl'] <= 0.02 and s['dsrl'] >= 0.9)}); nominal in {v['nominal']:.0%}, "
+        f"{100 * (v['nominal'] - v['dsrl']):.0f} points more (target ≥ 30: "
+        f"{mark(v['nominal'] - v['dsrl'] >= 0.3)}); robust in {v['robust']:.0%} with "
+        f"{s['robust']:.0%} success (at least as safe as dsrl: "
+        f"{mark(v['robust'] <= v['dsrl'])}). Without a shift, "
+        + ("no shielded mode violates." if not no_shift else
+           f"**{', '.join(no_shift)} violate{'s' if len(no_shift) == 1 else ''}**.")
+    )
+
+
 def table(envs=ENVS) -> str:
     lines = ["| env | shield | shift | violation rate | min h | success rate | return |",
              "|---|---|---|---|---|---|---|"]
-    notes = []
+    notes, checks = [], []
     for env in envs:
         path = env_dir(env) / "comparison.json"
         if not path.exists():
@@ -30,9 +61,10 @@ def table(envs=ENVS) -> str:
         notes.append(f"`{env}`: {res['seeds']} seeds, {res['episodes']} episodes, "
                      f"ρ = {res['rho']:g}")
         lines += table_rows(res, prefix=f"{env} | ")
+        checks.append(claims(res))
     header = ("Mean ± std over seeds; min h is the lowest barrier value over all evaluation "
               "episodes (negative = violated). " + "; ".join(notes) + ".")
-    return header + "\n\n" + "\n".join(lines) + "\n"
+    return (header + "\n\n" + "\n".join(checks) + "\n\n" + "\n".join(lines) + "\n")
 
 
 def replace_block(text: str, body: str) -> str:

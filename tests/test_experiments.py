@@ -36,3 +36,20 @@ def test_table_is_generated_and_stale_check_fails(tmp_path, monkeypatch, capsys)
     data["modes"]["nominal"]["eval"]["adversarial"]["across_seeds"]["violation_rate"]["mean"] = 0.5
     path.write_text(json.dumps(data))
     assert make_table.main(["--check"]) == 1
+
+
+def test_claims_line_reads_the_targets_from_the_numbers():
+    def ev(viol, succ):
+        return {"across_seeds": {"violation_rate": {"mean": viol, "std": 0.0},
+                                 "success_rate": {"mean": succ, "std": 0.0}}}
+
+    def res(dsrl_viol):
+        modes = {m: {"eval": {"adversarial": ev(va, 0.95), "nominal": ev(0.0, 1.0)}}
+                 for m, va in (("nominal", 0.44), ("dsrl", dsrl_viol), ("robust", 0.0))}
+        return {"env": "dubins1", "modes": modes}
+
+    good = make_table.claims(res(0.0))
+    assert "dsrl violates in 0% with 95% success" in good and "not met" not in good
+    assert "44 points more" in good and "no shielded mode violates" in good
+    bad = make_table.claims(res(0.2))
+    assert bad.count("**not met**") == 2 and "24 points more" in bad  # robust is still met
