@@ -8,7 +8,9 @@ from pathlib import Path
 from dsrl_jax import compare, configs
 
 RESULTS = Path("results")
-ENVS = ("dubins1", "dubins2", "quad", "quad2")
+# The paper's three systems. quad2 (the double-integrator quad, beyond the paper)
+# does not train reliably yet (docs/method.md, "Status"); `make compare ENV=quad2`.
+ENVS = ("dubins1", "dubins2", "quad")
 SEEDS = 5
 
 

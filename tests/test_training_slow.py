@@ -14,9 +14,9 @@ measured figures in the reason (see issue 4's notes):
 - quad2: 1 of 3 seeds learns (success 1.0 / 0 / 0), evaluation violations up to
   33%. Eight variants (dt 0.1, horizons 100-150, apex 0.5-1 m below the goal,
   gamma 0.98, actor lr 1e-4, critic 256, lr decay, velocity weight 0.01) got
-  more than one seed to 90% success (best: 1.0 / 0.65 / 0), and the HOCBF rows themselves let h reach -0.01
-  to -0.25 with a feasible QP: the continuous-time degree-2 condition needs a
-  discrete-time margin, as the first-order quad got.
+  at most one seed to 90% success (best: 1.0 / 0.65 / 0), and the HOCBF rows
+  let h reach -0.01 to -0.25 with every QP feasible: the continuous-time
+  degree-2 condition needs a discrete-time margin, as the first-order quad got.
 """
 
 import jax
