@@ -193,9 +193,13 @@ _DEFAULTS: dict[str, dict[str, Any]] = {
     # (the paper's drawing) the goal lies on the barrier's boundary, where
     # dh/dx = 0 and the discrete-time margin makes the row infeasible, so
     # the quad cannot get within the tolerance (success 1/0/0 measured).
+    # kappa 2 (kappa*dt = 0.1): with kappa 1 the dsrl and robust rows (the
+    # margin plus 2 |M r| rho) forbid the last 0.3 m of the descent, so they
+    # never reached the goal (0/5 seeds); 200 episodes (5 seeds: nominal
+    # 1.0 x 5, dsrl 1.0/1.0/0.6/1.0/1.0; at 120 episodes nominal failed 2/5).
     "quad": {
-        "episodes": 120,
-        "env": {"distance_power": 1.0, "cone_apex_depth": 0.5},
+        "episodes": 200,
+        "env": {"distance_power": 1.0, "cone_apex_depth": 0.5, "kappa": 2.0},
         "ddpg": {"noise_std": 0.2, "grad_clip_norm": 10.0, "actor_lr": 3e-4,
                  "critic_hidden": (128, 128)},
     },
