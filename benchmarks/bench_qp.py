@@ -8,8 +8,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
-import re
 import statistics
 import sys
 import time
@@ -19,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dsrl_jax import qp
+from dsrl_jax.machine import describe
 
 START, END = "<!-- bench-qp:start -->", "<!-- bench-qp:end -->"
 M = 3
@@ -74,16 +73,6 @@ def _time(fn, args, reps):
     return steady, first - steady
 
 
-def _machine():
-    cpu = platform.processor()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = re.search(r"model name\s*:\s*(.*)", f.read()).group(1)
-    except (OSError, AttributeError):
-        pass
-    return f"{cpu}, {os.cpu_count()} cores, jax {jax.__version__}, {jax.default_backend()}"
-
-
 def run(reps=7):
     rows = []
     for k in (1, 3):
@@ -101,7 +90,7 @@ def run(reps=7):
 
 def _markdown(rows, command):
     lines = [START, "## QP layer (`dsrl_jax.qp`) vs jaxopt BoxOSQP", "",
-             f"Machine: {_machine()}. float32, m = {M}, jit(vmap), median of repeated "
+             f"Machine: {describe()}. float32, m = {M}, jit(vmap), median of repeated "
              "timed calls after block_until_ready. BoxOSQP: tol 1e-5, implicit diff. "
              "Compile = first call minus steady-state call.", "",
              f"Command: `{command}`", "",

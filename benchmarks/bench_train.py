@@ -8,7 +8,6 @@ Run: .venv/bin/python -m benchmarks.bench_train --out docs/benchmarks.md
 from __future__ import annotations
 
 import argparse
-import platform
 import time
 from pathlib import Path
 
@@ -16,6 +15,7 @@ import jax
 import jax.numpy as jnp
 
 from dsrl_jax import configs, train
+from dsrl_jax.machine import describe
 from dsrl_jax.runner import seed_keys
 
 START, END = "<!-- bench-train:start -->", "<!-- bench-train:end -->"
@@ -44,20 +44,6 @@ def measure(env: str, shield: str, seeds: int, episodes: int = 2) -> dict:
             "compile_s": compile_s}
 
 
-def machine() -> str:
-    cpu = "unknown CPU"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    import os
-
-    return f"{cpu}, {os.cpu_count()} cores, {platform.python_version()}, jax {jax.__version__}"
-
-
 def write_section(path: Path, body: str) -> None:
     text = path.read_text() if path.exists() else "# Benchmarks\n"
     section = f"{START}\n{body}\n{END}"
@@ -84,7 +70,7 @@ def main(argv=None):
     lines = [
         "## Training engine (`make bench-train`)",
         "",
-        f"Machine: {machine()}. Command: `.venv/bin/python -m benchmarks.bench_train "
+        f"Machine: {describe()}. Command: `.venv/bin/python -m benchmarks.bench_train "
         f"--out {args.out}`.",
         f"Env `{args.env}`, horizon 200, DDPG 2x64 MLPs, batch 128, one update per env step "
         "with the actor's gradient through the QP shield; `dsrl` adds the end-of-episode "

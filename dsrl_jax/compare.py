@@ -15,21 +15,26 @@ def compare(config: Config, out_dir, seeds: int = 5, modes=MODES, episodes_eval:
             force: bool = False, progress: bool = True, log=print) -> dict:
     """One run folder per mode in ``out_dir``; writes comparison.json and .md.
 
-    A mode whose folder already holds a finished run (summary.json) is not
-    retrained unless ``force``, so an interrupted comparison continues.
+    A mode whose folder already holds a finished run (summary.json) of the
+    same config is not retrained unless ``force``, so an interrupted comparison
+    continues; a folder trained with another config is retrained.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     results = {"env": config.env, "seeds": seeds, "episodes": config.episodes,
-               "rho": config.env_config.shift_size, "modes": {}}
+               "rho": config.env_config.shift_size, "config": same_form(config), "modes": {}}
     for mode in modes:
         run_dir = out_dir / mode
         mode_config = config.override(shield=mode)
-        if force or not (run_dir / "summary.json").exists():
-            resume = (run_dir / "checkpoint").exists() and not force
+        saved = run_dir / "config.json"
+        stale = saved.exists() and json.loads(saved.read_text()) != same_form(mode_config)
+        if stale:
+            log(f"[{mode}] {run_dir} was trained with another config: retraining")
+        if force or stale or not (run_dir / "summary.json").exists():
+            resume = (run_dir / "checkpoint").exists() and not (force or stale)
             log(f"[{mode}] training {seeds} seeds x {config.episodes} episodes -> {run_dir}")
             runner.run(None if resume else mode_config, run_dir, seeds=seeds, resume=resume,
-                       force=force, progress=progress)
+                       force=force or stale, progress=progress)
         summary = json.loads((run_dir / "summary.json").read_text())
         evals, policy = {}, load_policy(run_dir)
         for shift in evaluate.SHIFTS:
@@ -39,6 +44,11 @@ def compare(config: Config, out_dir, seeds: int = 5, modes=MODES, episodes_eval:
     (out_dir / "comparison.json").write_text(json.dumps(results, indent=2))
     (out_dir / "comparison.md").write_text(markdown_table(results))
     return results
+
+
+def same_form(config: Config) -> dict:
+    """The config as its JSON file reads back (tuples as lists), for comparisons."""
+    return json.loads(config.to_json())
 
 
 def table_rows(results: dict, prefix: str = "") -> list[str]:

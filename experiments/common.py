@@ -20,11 +20,23 @@ def env_dir(env: str) -> Path:
 
 def comparison(env: str, seeds: int = SEEDS, force: bool = False) -> dict:
     """``results/<env>/comparison.json``, training and evaluating what is missing."""
-    path = env_dir(env) / "comparison.json"
-    if path.exists() and not force:
-        return json.loads(path.read_text())
+    cached = None if force else cached_comparison(env, seeds)
+    if cached is not None:
+        return cached
     return compare.compare(configs.get(env), env_dir(env), seeds=seeds, force=force,
                            progress=True)
+
+
+def cached_comparison(env: str, seeds: int = SEEDS) -> dict | None:
+    """The stored comparison if the current default config and seed count made it."""
+    path = env_dir(env) / "comparison.json"
+    if not path.exists():
+        return None
+    cached = json.loads(path.read_text())
+    if cached.get("config") == compare.same_form(configs.get(env)) and cached["seeds"] == seeds:
+        return cached
+    print(f"{path} was made with another config or seed count: recomputing")
+    return None
 
 
 def write_json(path: Path, data) -> Path:

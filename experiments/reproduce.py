@@ -7,8 +7,11 @@ into ``results/``, regenerates the README table, checks it, and records the time
 from __future__ import annotations
 
 import argparse
+import shutil
 import time
+from pathlib import Path
 
+from dsrl_jax.machine import describe
 from experiments import (
     fig_learning_curves,
     fig_omega_path,
@@ -16,7 +19,9 @@ from experiments import (
     fig_violation_vs_shift,
     make_table,
 )
-from experiments.common import ENVS, RESULTS, comparison, write_json
+from experiments.common import ENVS, RESULTS, cached_comparison, comparison, write_json
+
+FIGURES = Path("docs/figures")
 
 
 def main(argv=None) -> int:
@@ -25,6 +30,7 @@ def main(argv=None) -> int:
     p.add_argument("--force", action="store_true", help="retrain even if results exist")
     args = p.parse_args(argv)
     envs = tuple(args.envs.split(","))
+    trained = [e for e in envs if args.force or cached_comparison(e) is None]
     steps = [(f"compare {e}", lambda e=e: comparison(e, force=args.force)) for e in envs]
     steps += [(f"trajectories {e}", lambda e=e: fig_trajectories.main(e))
               for e in envs if e != "quad2"]
@@ -32,10 +38,8 @@ def main(argv=None) -> int:
         tuple(e for e in ("dubins1", "dubins2") if e in envs)))]
     steps += [(f"violation vs shift {e}", lambda e=e: fig_violation_vs_shift.main(e))
               for e in envs]
-    steps += [("omega path", lambda: fig_omega_path.main(envs[0])),
-              ("table", lambda: make_table.main([])),
-              ("table check", lambda: make_table.main(["--check"]))]
-    t0, timings = time.perf_counter(), {}
+    steps += [("omega path", lambda: fig_omega_path.main(envs[0]))]
+    started, t0, timings = time.time(), time.perf_counter(), {}
     for i, (name, fn) in enumerate(steps, 1):
         print(f"[{i}/{len(steps)}] {name} (elapsed {time.perf_counter() - t0:.0f} s)",
               flush=True)
@@ -45,9 +49,20 @@ def main(argv=None) -> int:
         if isinstance(rc, int) and rc != 0:
             return rc
     total = time.perf_counter() - t0
-    write_json(RESULTS / "reproduce_time.json", {"seconds": total, "steps": timings})
+    write_json(RESULTS / "reproduce_time.json", {
+        "seconds": total, "steps": timings, "envs": list(envs), "trained": trained,
+        "machine": describe()})
+    # The README shows the figures from docs/figures/ (results/ is not committed);
+    # only those this run drew, not leftovers of earlier runs.
+    FIGURES.mkdir(parents=True, exist_ok=True)
+    for png in sorted(RESULTS.glob("*.png")):
+        if png.stat().st_mtime >= started:
+            shutil.copy2(png, FIGURES / png.name)
+    print(f"copied the figures to {FIGURES}/")
+    # Last, so the README can state how long this run took.
+    rc = make_table.main([])
     print(f"done in {total:.0f} s")
-    return 0
+    return rc
 
 
 if __name__ == "__main__":

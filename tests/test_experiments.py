@@ -1,6 +1,9 @@
 """The README table generator and its staleness check."""
 
 import json
+from pathlib import Path
+
+import pytest
 
 from experiments import make_table
 
@@ -53,3 +56,14 @@ def test_claims_line_reads_the_targets_from_the_numbers():
     assert "44 points more" in good and "no shielded mode violates" in good
     bad = make_table.claims(res(0.2))
     assert bad.count("**not met**") == 2 and "24 points more" in bad  # robust is still met
+
+
+def test_readme_table_matches_the_committed_comparisons():
+    """CI's staleness check: the README block is what docs/results/*.json give."""
+    root = Path(__file__).resolve().parents[1]
+    committed = root / "docs" / "results"
+    if not any(committed.glob("*.json")):
+        pytest.skip("no committed comparisons yet (make reproduce writes docs/results/)")
+    readme = (root / "README.md").read_text()
+    assert make_table.readme_block(readme) == make_table.table(root=committed), (
+        "README results table is stale: run `python -m experiments.make_table`")
