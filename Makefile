@@ -2,6 +2,7 @@ PY ?= .venv/bin/python
 ENV ?= dubins1
 SEEDS ?= 3
 COMPARE_SEEDS ?= 5
+COMPARE_JOBS ?= 2
 SHIELD ?= dsrl
 EPISODES ?=
 OUT ?=
@@ -40,7 +41,7 @@ bench-train:
 	$(PY) -m benchmarks.bench_train --out docs/benchmarks.md
 
 compare:
-	$(PY) -m dsrl_jax compare --env $(ENV) --seeds $(COMPARE_SEEDS) --out $(if $(OUT),$(OUT),runs/compare-$(ENV)) $(EPISODES_ARG)
+	$(PY) -m dsrl_jax compare --env $(ENV) --seeds $(COMPARE_SEEDS) --jobs $(COMPARE_JOBS) --out $(if $(OUT),$(OUT),runs/compare-$(ENV)) $(EPISODES_ARG)
 
 evaluate:
 	$(PY) -m dsrl_jax evaluate --run $(RUN) --shift all

@@ -107,8 +107,10 @@ def _compare(args) -> int:
 
     config = build_config(args.env, None, args.episodes, args.set)
     try:
+        if args.jobs < 1:
+            raise UsageError(f"--jobs must be >= 1, got {args.jobs}")
         res = compare.compare(config, args.out, seeds=args.seeds, episodes_eval=args.eval_episodes,
-                              force=args.force, progress=not args.quiet)
+                              force=args.force, progress=not args.quiet, jobs=args.jobs)
     except runner.RunError as exc:
         raise UsageError(str(exc)) from None
     except KeyboardInterrupt:
@@ -148,6 +150,8 @@ def parser() -> argparse.ArgumentParser:
     c.add_argument("--out", required=True)
     c.add_argument("--force", action="store_true", help="retrain modes that already finished")
     c.add_argument("--quiet", action="store_true")
+    c.add_argument("--jobs", type=int, default=1,
+                   help="shield modes trained at once, in separate processes (2 suits 2 cores)")
     c.add_argument("--set", nargs="*", action="extend", default=[], metavar="FIELD=VALUE")
     c.set_defaults(func=_compare)
     return p

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 from dsrl_jax import evaluate, runner
@@ -11,18 +13,32 @@ from dsrl_jax.policy import load_policy
 from dsrl_jax.shield import MODES
 
 
+def _train_mode(config: Config | None, run_dir: Path, seeds: int, resume: bool, force: bool,
+                progress: bool) -> str:
+    runner.run(config, run_dir, seeds=seeds, resume=resume, force=force, progress=progress)
+    return str(run_dir)
+
+
 def compare(config: Config, out_dir, seeds: int = 5, modes=MODES, episodes_eval: int = 32,
-            force: bool = False, progress: bool = True, log=print) -> dict:
+            force: bool = False, progress: bool = True, log=print, jobs: int = 1) -> dict:
     """One run folder per mode in ``out_dir``; writes comparison.json and .md.
 
     A mode whose folder already holds a finished run (summary.json) of the
     same config is not retrained unless ``force``, so an interrupted comparison
     continues; a folder trained with another config is retrained.
+
+    ``jobs > 1`` trains that many modes at once in separate processes. One
+    XLA process keeps only about 1.2 of this machine's 2 cores busy at these
+    network sizes, so two jobs finish sooner; every mode's numbers are the
+    same as when trained alone (each run is deterministic on its own).
     """
+    if jobs < 1:
+        raise ValueError(f"jobs must be >= 1, got {jobs}")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     results = {"env": config.env, "seeds": seeds, "episodes": config.episodes,
                "rho": config.env_config.shift_size, "config": same_form(config), "modes": {}}
+    pending = []
     for mode in modes:
         run_dir = out_dir / mode
         mode_config = config.override(shield=mode)
@@ -33,8 +49,20 @@ def compare(config: Config, out_dir, seeds: int = 5, modes=MODES, episodes_eval:
         if force or stale or not (run_dir / "summary.json").exists():
             resume = (run_dir / "checkpoint").exists() and not (force or stale)
             log(f"[{mode}] training {seeds} seeds x {config.episodes} episodes -> {run_dir}")
-            runner.run(None if resume else mode_config, run_dir, seeds=seeds, resume=resume,
-                       force=force or stale, progress=progress)
+            pending.append((None if resume else mode_config, run_dir, seeds, resume,
+                            force or stale))
+    if jobs == 1 or len(pending) <= 1:
+        for args in pending:
+            _train_mode(*args, progress)
+    else:
+        # spawn, not fork: a forked JAX runtime can deadlock.
+        ctx = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
+            futures = [pool.submit(_train_mode, *args, False) for args in pending]
+            for future in as_completed(futures):
+                log(f"trained {future.result()}")
+    for mode in modes:
+        run_dir = out_dir / mode
         summary = json.loads((run_dir / "summary.json").read_text())
         evals, policy = {}, load_policy(run_dir)
         for shift in evaluate.SHIFTS:

@@ -12,6 +12,7 @@ RESULTS = Path("results")
 # does not train reliably yet (docs/method.md, "Status"); `make compare ENV=quad2`.
 ENVS = ("dubins1", "dubins2", "quad")
 SEEDS = 5
+JOBS = 2  # shield modes trained at once (dsrl_jax.compare.compare)
 
 
 def env_dir(env: str) -> Path:
@@ -24,7 +25,7 @@ def comparison(env: str, seeds: int = SEEDS, force: bool = False) -> dict:
     if cached is not None:
         return cached
     return compare.compare(configs.get(env), env_dir(env), seeds=seeds, force=force,
-                           progress=True)
+                           progress=True, jobs=JOBS)
 
 
 def cached_comparison(env: str, seeds: int = SEEDS) -> dict | None:

@@ -94,3 +94,27 @@ def test_dro_bad_config_exits_2(override, match, capsys):
     assert cli.main(["train", "--shield", "dsrl", "--set", override]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and match in err
+
+
+def test_compare_in_two_processes_gives_the_numbers_of_one(tmp_path):
+    """jobs=2 trains modes in spawned processes: same numbers as in-process; a
+    folder trained with another config is retrained, an up-to-date one reused."""
+    from dsrl_jax import compare
+
+    cfg = tiny(episodes=2)
+    kw = dict(seeds=1, modes=("none", "nominal"), episodes_eval=2, progress=False)
+    one = compare.compare(cfg, tmp_path / "one", log=lambda _: None, **kw)
+    two = compare.compare(cfg, tmp_path / "two", log=lambda _: None, jobs=2, **kw)
+    for mode in ("none", "nominal"):
+        assert one["modes"][mode]["eval"] == two["modes"][mode]["eval"]
+        assert (one["modes"][mode]["train"]["return"]
+                == two["modes"][mode]["train"]["return"])
+    logs = []
+    compare.compare(cfg, tmp_path / "one", log=logs.append, **kw)
+    assert not any("training" in line for line in logs)  # reused
+    logs.clear()
+    compare.compare(cfg.override(episodes=4), tmp_path / "one", log=logs.append,
+                    **{**kw, "modes": ("none",)})
+    assert sum("another config: retraining" in line for line in logs) == 1
+    with pytest.raises(ValueError, match="jobs"):
+        compare.compare(cfg, tmp_path / "three", jobs=0, **kw)
