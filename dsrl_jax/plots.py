@@ -65,6 +65,15 @@ def _draw_obstacles(ax, env):
                                  color="green", label="goal tolerance"))
 
 
+def _framed(states: np.ndarray, lo: np.ndarray, hi: np.ndarray, label: str):
+    """Positions outside the scene box set to NaN (so the frame stays on the
+    scene, not on an early policy that flies away), and the label says so."""
+    pos = np.array(states[:, : lo.shape[0]], dtype=float)
+    outside = np.any((pos < lo) | (pos > hi), axis=1)
+    pos[outside] = np.nan
+    return pos, (f"{label} (leaves the frame)" if outside.any() else label)
+
+
 def trajectories_2d(env, trajectories: dict, title: str, out, violations: dict | None = None):
     """Planar paths (label -> (T+1, n) states) with obstacles, start and goal, to scale.
 
@@ -73,21 +82,29 @@ def trajectories_2d(env, trajectories: dict, title: str, out, violations: dict |
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(5.2, 5.2), dpi=120)
     _draw_obstacles(ax, env)
+    start = np.asarray(env.config.start)
+    points = [start[:2], np.asarray(env.config.goal)]
+    points += [np.array([cx, cy]) + d for cx, cy, r in env.config.obstacles
+               for d in (np.array([r, r]), np.array([-r, -r]))]
+    lo, hi = np.min(points, axis=0) - 1.5, np.max(points, axis=0) + 1.5
+    marked = False
     for i, (label, states) in enumerate(trajectories.items()):
-        states = np.asarray(states)
-        ax.plot(states[:, 0], states[:, 1], color=f"C{i}", lw=1.6, label=label)
+        pos, shown = _framed(np.asarray(states), lo, hi, label)
+        ax.plot(pos[:, 0], pos[:, 1], color=f"C{i}", lw=1.6, label=shown)
         if violations is not None and label in violations:
             bad = np.asarray(violations[label])
             if bad.any():
-                ax.plot(states[bad, 0], states[bad, 1], "x", color="red", ms=5,
-                        label="violation (h < 0)" if i == 0 else None)
-    start = np.asarray(env.config.start)
+                ax.plot(pos[bad, 0], pos[bad, 1], "x", color="red", ms=5,
+                        label=None if marked else "violation (h < 0)")
+                marked = True
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
     ax.plot(start[0], start[1], "ko", label="start")
     ax.plot(*env.config.goal, "g*", ms=12, label="goal")
     ax.set_aspect("equal")
     ax.set_xlabel("x position (m)")
     ax.set_ylabel("y position (m)")
-    return _finish(plt, fig, ax, title, out, "upper left")
+    return _finish(plt, fig, ax, title, out, "best")
 
 
 def trajectories_cone(env, trajectories: dict, title: str, out):
@@ -96,7 +113,12 @@ def trajectories_cone(env, trajectories: dict, title: str, out):
     fig = plt.figure(figsize=(6, 5.2), dpi=120)
     ax = fig.add_subplot(projection="3d")
     delta = env.config.cone_half_angle
-    z_top = max(float(np.max(np.asarray(s)[:, 2])) for s in trajectories.values()) * 1.05
+    start = np.asarray(env.config.start)
+    apex = np.asarray(env.config.apex)
+    z_top = start[2] + 1.0 - apex[2]  # cone height drawn, above its apex
+    reach = z_top * np.tan(delta) + 0.5
+    lo = np.array([apex[0] - reach, apex[1] - reach, apex[2] - 0.5])
+    hi = np.array([apex[0] + reach, apex[1] + reach, apex[2] + z_top])
     zz, tt = np.meshgrid(np.linspace(0, z_top, 30), np.linspace(0, 2 * np.pi, 60))
     rr = zz * np.tan(delta)
     gx, gy, gz = env.config.goal
@@ -105,14 +127,20 @@ def trajectories_cone(env, trajectories: dict, title: str, out):
                     alpha=0.18, linewidth=0)
     cone_label = f"glide-slope cone (δ = {np.degrees(delta):.0f}°)"
     ax.plot([], [], color="0.6", lw=6, alpha=0.4, label=cone_label)
+    marked = False
     for i, (label, states) in enumerate(trajectories.items()):
         s = np.asarray(states)
-        ax.plot(s[:, 0], s[:, 1], s[:, 2], color=f"C{i}", lw=1.6, label=label)
+        pos, shown = _framed(s, lo, hi, label)
+        ax.plot(pos[:, 0], pos[:, 1], pos[:, 2], color=f"C{i}", lw=1.6, label=shown)
         h = np.asarray([float(env.barriers(np.asarray(x, np.float32))[0]) for x in s])
-        if (h < 0).any():
-            ax.scatter(s[h < 0, 0], s[h < 0, 1], s[h < 0, 2], color="red", marker="x", s=12,
-                       label="violation (outside cone)" if i == 0 else None)
-    start = np.asarray(env.config.start)
+        bad = (h < 0) & ~np.isnan(pos[:, 0])
+        if bad.any():
+            ax.scatter(pos[bad, 0], pos[bad, 1], pos[bad, 2], color="red", marker="x", s=12,
+                       label=None if marked else "violation (outside cone)")
+            marked = True
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.set_zlim(lo[2], hi[2])
     ax.scatter([start[0]], [start[1]], [start[2]], color="k", label="start")
     ax.scatter([gx], [gy], [gz], color="green", marker="*", s=80, label="landing site (goal)")
     ax.set_xlabel("x (m)")
