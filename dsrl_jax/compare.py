@@ -19,6 +19,42 @@ def _train_mode(config: Config | None, run_dir: Path, seeds: int, resume: bool, 
     return str(run_dir)
 
 
+def pending_trainings(config: Config, out_dir, seeds: int = 5, modes=MODES,
+                      force: bool = False, log=print) -> list[tuple]:
+    """The ``_train_mode`` arguments of every mode in ``out_dir`` that needs training."""
+    out_dir = Path(out_dir)
+    pending = []
+    for mode in modes:
+        run_dir = out_dir / mode
+        mode_config = config.override(shield=mode)
+        saved = run_dir / "config.json"
+        stale = saved.exists() and json.loads(saved.read_text()) != same_form(mode_config)
+        if stale:
+            log(f"[{mode}] {run_dir} was trained with another config: retraining")
+        if force or stale or not (run_dir / "summary.json").exists():
+            resume = (run_dir / "checkpoint").exists() and not (force or stale)
+            log(f"[{mode}] training {seeds} seeds x {config.episodes} episodes -> {run_dir}")
+            pending.append((None if resume else mode_config, run_dir, seeds, resume,
+                            force or stale))
+    return pending
+
+
+def train_all(pending: list[tuple], jobs: int = 1, progress: bool = True, log=print) -> None:
+    """Run ``pending_trainings`` output, ``jobs`` at a time in spawned processes."""
+    if jobs < 1:
+        raise ValueError(f"jobs must be >= 1, got {jobs}")
+    if jobs == 1 or len(pending) <= 1:
+        for args in pending:
+            _train_mode(*args, progress)
+        return
+    # spawn, not fork: a forked JAX runtime can deadlock.
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
+        futures = [pool.submit(_train_mode, *args, False) for args in pending]
+        for future in as_completed(futures):
+            log(f"trained {future.result()}")
+
+
 def compare(config: Config, out_dir, seeds: int = 5, modes=MODES, episodes_eval: int = 32,
             force: bool = False, progress: bool = True, log=print, jobs: int = 1) -> dict:
     """One run folder per mode in ``out_dir``; writes comparison.json and .md.
@@ -38,29 +74,7 @@ def compare(config: Config, out_dir, seeds: int = 5, modes=MODES, episodes_eval:
     out_dir.mkdir(parents=True, exist_ok=True)
     results = {"env": config.env, "seeds": seeds, "episodes": config.episodes,
                "rho": config.env_config.shift_size, "config": same_form(config), "modes": {}}
-    pending = []
-    for mode in modes:
-        run_dir = out_dir / mode
-        mode_config = config.override(shield=mode)
-        saved = run_dir / "config.json"
-        stale = saved.exists() and json.loads(saved.read_text()) != same_form(mode_config)
-        if stale:
-            log(f"[{mode}] {run_dir} was trained with another config: retraining")
-        if force or stale or not (run_dir / "summary.json").exists():
-            resume = (run_dir / "checkpoint").exists() and not (force or stale)
-            log(f"[{mode}] training {seeds} seeds x {config.episodes} episodes -> {run_dir}")
-            pending.append((None if resume else mode_config, run_dir, seeds, resume,
-                            force or stale))
-    if jobs == 1 or len(pending) <= 1:
-        for args in pending:
-            _train_mode(*args, progress)
-    else:
-        # spawn, not fork: a forked JAX runtime can deadlock.
-        ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
-            futures = [pool.submit(_train_mode, *args, False) for args in pending]
-            for future in as_completed(futures):
-                log(f"trained {future.result()}")
+    train_all(pending_trainings(config, out_dir, seeds, modes, force, log), jobs, progress, log)
     for mode in modes:
         run_dir = out_dir / mode
         summary = json.loads((run_dir / "summary.json").read_text())

@@ -11,6 +11,7 @@ import shutil
 import time
 from pathlib import Path
 
+from dsrl_jax import compare, configs
 from dsrl_jax.machine import describe
 from experiments import (
     fig_learning_curves,
@@ -19,9 +20,42 @@ from experiments import (
     fig_violation_vs_shift,
     make_table,
 )
-from experiments.common import ENVS, RESULTS, cached_comparison, comparison, write_json
+from experiments.common import (
+    ENVS,
+    JOBS,
+    RESULTS,
+    SEEDS,
+    cached_comparison,
+    comparison,
+    env_dir,
+    write_json,
+)
 
 FIGURES = Path("docs/figures")
+
+
+_MODE_COST = {"none": 0.6, "nominal": 1.0, "dsrl": 1.3, "robust": 1.2}
+
+
+def _cost(args) -> float:
+    """Rough training cost of one pending run, for longest-first scheduling."""
+    config = args[0]
+    if config is None:  # a resumed run: unknown remainder, start it early
+        return float("inf")
+    width = sum(config.ddpg.critic_hidden) + sum(config.ddpg.actor_hidden)
+    return config.episodes * config.env_config.horizon * width * _MODE_COST[config.shield]
+
+
+def train_everything(envs, force: bool) -> None:
+    """Every (env, mode) run that is missing, in one pool of JOBS processes,
+    longest first, so no worker idles while another env's slow mode runs."""
+    pending = []
+    for env in envs:
+        if force:  # recomputed below from the retrained runs, not reused
+            (env_dir(env) / "comparison.json").unlink(missing_ok=True)
+        pending += compare.pending_trainings(configs.get(env), env_dir(env), seeds=SEEDS,
+                                             force=force)
+    compare.train_all(sorted(pending, key=_cost, reverse=True), jobs=JOBS)
 
 
 def main(argv=None) -> int:
@@ -31,7 +65,8 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     envs = tuple(args.envs.split(","))
     trained = [e for e in envs if args.force or cached_comparison(e) is None]
-    steps = [(f"compare {e}", lambda e=e: comparison(e, force=args.force)) for e in envs]
+    steps = [("train all modes", lambda: train_everything(trained, args.force))]
+    steps += [(f"compare {e}", lambda e=e: comparison(e, force=False)) for e in envs]
     steps += [(f"trajectories {e}", lambda e=e: fig_trajectories.main(e))
               for e in envs if e != "quad2"]
     steps += [("learning curves", lambda: fig_learning_curves.main(
