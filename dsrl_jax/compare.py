@@ -6,6 +6,7 @@ import json
 import multiprocessing
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
+from typing import NamedTuple
 
 from dsrl_jax import evaluate, runner
 from dsrl_jax.configs import Config
@@ -13,15 +14,25 @@ from dsrl_jax.policy import load_policy
 from dsrl_jax.shield import MODES
 
 
-def _train_mode(config: Config | None, run_dir: Path, seeds: int, resume: bool, force: bool,
-                progress: bool) -> str:
-    runner.run(config, run_dir, seeds=seeds, resume=resume, force=force, progress=progress)
-    return str(run_dir)
+class PendingRun(NamedTuple):
+    """One mode's training still to do (``config`` is None when resuming)."""
+
+    config: Config | None
+    run_dir: Path
+    seeds: int
+    resume: bool
+    force: bool
+
+
+def _train_mode(run: PendingRun, progress: bool) -> str:
+    runner.run(run.config, run.run_dir, seeds=run.seeds, resume=run.resume, force=run.force,
+               progress=progress)
+    return str(run.run_dir)
 
 
 def pending_trainings(config: Config, out_dir, seeds: int = 5, modes=MODES,
-                      force: bool = False, log=print) -> list[tuple]:
-    """The ``_train_mode`` arguments of every mode in ``out_dir`` that needs training."""
+                      force: bool = False, log=print) -> list[PendingRun]:
+    """Every mode in ``out_dir`` that needs training (missing, unfinished or stale)."""
     out_dir = Path(out_dir)
     pending = []
     for mode in modes:
@@ -34,23 +45,24 @@ def pending_trainings(config: Config, out_dir, seeds: int = 5, modes=MODES,
         if force or stale or not (run_dir / "summary.json").exists():
             resume = (run_dir / "checkpoint").exists() and not (force or stale)
             log(f"[{mode}] training {seeds} seeds x {config.episodes} episodes -> {run_dir}")
-            pending.append((None if resume else mode_config, run_dir, seeds, resume,
-                            force or stale))
+            pending.append(PendingRun(None if resume else mode_config, run_dir, seeds, resume,
+                                      force or stale))
     return pending
 
 
-def train_all(pending: list[tuple], jobs: int = 1, progress: bool = True, log=print) -> None:
+def train_all(pending: list[PendingRun], jobs: int = 1, progress: bool = True,
+              log=print) -> None:
     """Run ``pending_trainings`` output, ``jobs`` at a time in spawned processes."""
     if jobs < 1:
         raise ValueError(f"jobs must be >= 1, got {jobs}")
     if jobs == 1 or len(pending) <= 1:
-        for args in pending:
-            _train_mode(*args, progress)
+        for run in pending:
+            _train_mode(run, progress)
         return
     # spawn, not fork: a forked JAX runtime can deadlock.
     ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
-        futures = [pool.submit(_train_mode, *args, False) for args in pending]
+        futures = [pool.submit(_train_mode, run, False) for run in pending]
         for future in as_completed(futures):
             log(f"trained {future.result()}")
 
@@ -68,8 +80,6 @@ def compare(config: Config, out_dir, seeds: int = 5, modes=MODES, episodes_eval:
     network sizes, so two jobs finish sooner; every mode's numbers are the
     same as when trained alone (each run is deterministic on its own).
     """
-    if jobs < 1:
-        raise ValueError(f"jobs must be >= 1, got {jobs}")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     results = {"env": config.env, "seeds": seeds, "episodes": config.episodes,

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 
@@ -122,9 +124,8 @@ def trajectories_cone(env, trajectories: dict, title: str, out):
     zz, tt = np.meshgrid(np.linspace(0, z_top, 30), np.linspace(0, 2 * np.pi, 60))
     rr = zz * np.tan(delta)
     gx, gy, gz = env.config.goal
-    ax_, ay_, az_ = env.config.apex
-    ax.plot_surface(ax_ + rr * np.cos(tt), ay_ + rr * np.sin(tt), az_ + zz, color="0.6",
-                    alpha=0.18, linewidth=0)
+    ax.plot_surface(apex[0] + rr * np.cos(tt), apex[1] + rr * np.sin(tt), apex[2] + zz,
+                    color="0.6", alpha=0.18, linewidth=0)
     cone_label = f"glide-slope cone (δ = {np.degrees(delta):.0f}°)"
     ax.plot([], [], color="0.6", lw=6, alpha=0.4, label=cone_label)
     marked = False
@@ -132,7 +133,7 @@ def trajectories_cone(env, trajectories: dict, title: str, out):
         s = np.asarray(states)
         pos, shown = _framed(s, lo, hi, label)
         ax.plot(pos[:, 0], pos[:, 1], pos[:, 2], color=f"C{i}", lw=1.6, label=shown)
-        h = np.asarray([float(env.barriers(np.asarray(x, np.float32))[0]) for x in s])
+        h = np.asarray(jax.vmap(env.barriers)(jnp.asarray(s, jnp.float32)))[:, 0]
         bad = (h < 0) & ~np.isnan(pos[:, 0])
         if bad.any():
             ax.scatter(pos[bad, 0], pos[bad, 1], pos[bad, 2], color="red", marker="x", s=12,

@@ -126,10 +126,11 @@ def main(argv=None) -> int:
     RESULTS.mkdir(exist_ok=True)
     (RESULTS / "table.md").write_text(body)
     COMMITTED.mkdir(parents=True, exist_ok=True)
-    for env in tabled_envs():
+    tabled = tabled_envs()
+    for env in tabled:
         shutil.copy2(env_dir(env) / "comparison.json", COMMITTED / f"{env}.json")
     readme = replace_block(readme, body)
-    line = timing_line(tabled_envs())
+    line = timing_line(tabled)
     if line is not None and TIME_START in readme:
         readme = replace_block(readme, line, TIME_START, TIME_END)
     README.write_text(readme)

@@ -37,9 +37,9 @@ FIGURES = Path("docs/figures")
 _MODE_COST = {"none": 0.6, "nominal": 1.0, "dsrl": 1.3, "robust": 1.2}
 
 
-def _cost(args) -> float:
+def _cost(run: compare.PendingRun) -> float:
     """Rough training cost of one pending run, for longest-first scheduling."""
-    config = args[0]
+    config = run.config
     if config is None:  # a resumed run: unknown remainder, start it early
         return float("inf")
     width = sum(config.ddpg.critic_hidden) + sum(config.ddpg.actor_hidden)
