@@ -136,15 +136,24 @@ def min_norm_slack(A, b, lo, hi, run, max_steps: int):
                                                        jnp.zeros((1, 1), dt)]])
         rhs = jnp.concatenate([jnp.zeros(n, dt), jnp.ones(1, dt)])
         sol = jnp.linalg.solve(K, rhs)
+        sol = sol + jnp.linalg.solve(K, rhs - K @ sol)
         return jnp.where(mask, sol[:n], 0.0)
 
     def body(st):
         P, mask, wts, x, minor, done, it = st
-        mask_prev = mask
+        mask_prev, wts_prev = mask, wts
         scale = jnp.maximum(jnp.max(jnp.where(mask[:, None], P * P, 0.0)), 1.0)
-        # Major step: add the LMO vertex unless x is already optimal.
+        size = jnp.sqrt(scale)
+        # Major step: add the LMO vertex unless x is already optimal. Wolfe's
+        # gap x.(x - v) is computed to about eps |x| |P|: a tolerance of
+        # eps |P|^2 alone stopped float32 runs with ||s*|| ~ 1e-2 at 60%
+        # excess slack, so it is taken relative to |x| |P|. Rounding can
+        # then keep the gap above it; a vertex already in the corral, a full
+        # corral, or a step that does not decrease ||x|| ends the run too.
         v = lmo(x)
-        converged = x @ x - x @ v <= 64 * eps * scale
+        gap_ok = x @ x - x @ v <= 64 * eps * size * (jnp.sqrt(x @ x) + 64 * eps * size)
+        dup = jnp.any(mask & (jnp.sum((P - v[None, :]) ** 2, axis=1) <= (64 * eps * size) ** 2))
+        converged = gap_ok | dup | jnp.all(mask)
         slot = jnp.argmin(mask)
         P_maj = jnp.where((jnp.arange(n) == slot)[:, None], v[None, :], P)
         mask_maj = mask | (jnp.arange(n) == slot)
@@ -162,9 +171,14 @@ def min_norm_slack(A, b, lo, hi, run, max_steps: int):
         new_mask = mask & ~drop
         new_w = jnp.where(new_mask, new_w, 0.0)
         new_w = new_w / jnp.sum(new_w)
-        wts = jnp.where(done, wts, new_w)
+        x_new = P.T @ new_w
+        # A drop with theta = 0 leaves x in place up to rounding: not a stall.
+        grew = x_new @ x_new > (1 + 64 * eps) * (x @ x) + (64 * eps * size) ** 2
+        stalled = ~jnp.all(jnp.isfinite(x_new)) | grew
+        done = done | stalled
+        wts = jnp.where(done, wts_prev, new_w)
         mask = jnp.where(done, mask_prev, new_mask)
-        x = jnp.where(done, x, P.T @ wts)
+        x = jnp.where(done, x, x_new)
         return P, mask, wts, x, ~inside & ~done, done, it + 1
 
     v0 = lmo(jnp.zeros(k, dt))

@@ -59,7 +59,13 @@ def psd_solve(G: jax.Array, y: jax.Array, rows: jax.Array) -> jax.Array:
 def polish(u_ref, A, b, lo, hi, rows, free, clo):
     """Exact multipliers and solution for a given active pattern.
 
-    Solves A_RF (u_ref_F + A_RF^T lam_R) + A_RC u_C + b_R = 0 for lam_R.
+    Solves A_RF (u_ref_F + A_RF^T lam_R) + A_RC u_C + b_R = 0 for lam_R by
+    an SVD of the row-scaled A_RF rather than its Gram matrix: the Gram
+    squares the condition number, and in float32 its smallest eigenvalue
+    drowns in rounding (an infeasible pair of near-opposite rows with
+    cond(A_RF) ~ 300 lost its second multiplier that way). Singular values
+    below 64 eps of the largest are dropped (exactly dependent rows), which
+    keeps every row pattern the active-set method accepts as independent.
 
     Args:
         u_ref, A, b, lo, hi: problem data (b may include a fixed slack).
@@ -73,9 +79,14 @@ def polish(u_ref, A, b, lo, hi, rows, free, clo):
     bound = jnp.where(clo, lo, hi)
     M = jnp.where(rows[:, None] & free[None, :], A, 0.0)
     Ac = jnp.where(rows[:, None] & ~free[None, :], A, 0.0)
-    rhs = -(M @ u_ref + Ac @ bound + b)
-    lam = psd_solve(M @ M.T, rhs, rows)
-    lam = jnp.maximum(lam, 0.0)
+    rhs = jnp.where(rows, -(M @ u_ref + Ac @ bound + b), 0.0)
+    norms = jnp.linalg.norm(M, axis=1)
+    scale = jnp.where(rows & (norms > 0), 1.0 / jnp.where(norms > 0, norms, 1.0), 0.0)
+    U, sv, _ = jnp.linalg.svd(scale[:, None] * M, full_matrices=False)
+    cutoff = 64 * jnp.finfo(A.dtype).eps * jnp.maximum(jnp.max(sv), 1.0)
+    inv2 = jnp.where(sv > cutoff, 1.0 / jnp.where(sv > cutoff, sv, 1.0) ** 2, 0.0)
+    lam = scale * (U @ (inv2 * (U.T @ (scale * rhs))))
+    lam = jnp.where(rows, jnp.maximum(lam, 0.0), 0.0)
     u = jnp.where(free, u_ref + A.T @ lam, bound)
     return jnp.clip(u, lo, hi), lam
 

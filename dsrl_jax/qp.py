@@ -97,33 +97,55 @@ def _solve_rows(u_ref, A, b, lo, hi):
     steps = 4 * (k + 2 * m) + 8
 
     tol = 64 * jnp.finfo(dt).eps
-    # s* is only as accurate as Wolfe's Gram solves; relax the thin tie-break
-    # set so that the second projection is reliably feasible.
-    relax = 1024 * jnp.finfo(dt).eps
+    # The tie-break set box ∩ {A u + b + s* >= 0} is a thin face. It is not
+    # relaxed: the active-set method already accepts violations below 32 eps,
+    # which covers the error of s*; relaxing it by 1024 eps moved the float32
+    # answer along near-opposite rows by up to 0.1.
     d_box = jnp.concatenate([-lon, hin])
 
     def phase(carry, second):
         # Phase 0 projects; phase 1 (only if phase 0 found the rows
-        # infeasible) computes s* and projects onto the relaxed rows. A scan
+        # infeasible) computes s* and projects onto the slackened rows. A scan
         # of length 2 traces each kernel once.
-        W_prev, infeas, s = carry
+        W_prev, x_prev, lam_prev, infeas, s = carry
         run2 = second & infeas
         # Least squares of the raw rows (not the unit ones): s is in units of
         # sigma and rescaled per row for the unit-row projection below.
         s = jnp.where(run2, _qp_dual.min_norm_slack(A, b / sigma, lon, hin, run2,
                                                     8 * (k + m) + 16), s)
-        s_rel = jnp.where(run2, (s + relax * (1.0 + s)) * inv_n, 0.0)
+        s_rel = jnp.where(run2, s * inv_n, 0.0)
         d = jnp.concatenate([bn + s_rel, d_box])
-        _, W, _, bad = _qp_dual.goldfarb_idnani(x0, C, d, ~second | infeas, steps)
-        W = jnp.where(~second | infeas, W, W_prev)
-        return (W, jnp.where(second, infeas, bad), s), None
+        x, W, lam_all, bad = _qp_dual.goldfarb_idnani(x0, C, d, ~second | infeas, steps)
+        new = ~second | infeas
+        W = jnp.where(new, W, W_prev)
+        x = jnp.where(new, x, x_prev)
+        lam_all = jnp.where(new, lam_all, lam_prev)
+        return (W, x, lam_all, jnp.where(second, infeas, bad), s), None
 
-    init = (jnp.zeros(k + 2 * m, bool), jnp.zeros((), bool), jnp.zeros(k, dt))
-    (W, infeas, s), _ = jax.lax.scan(phase, init, jnp.arange(2) > 0)
+    init = (jnp.zeros(k + 2 * m, bool), x0, jnp.zeros(k + 2 * m, dt), jnp.zeros((), bool),
+            jnp.zeros(k, dt))
+    (W, x, lam_all, infeas, s), _ = jax.lax.scan(phase, init, jnp.arange(2) > 0)
     feasible = ~infeas | (jnp.max(s * inv_n) <= tol)
     rows, clo, chi = W[:k], W[k:k + m], W[k + m:] & ~W[k:k + m]
-    slack = jnp.where(infeas, (s + relax * (1.0 + s)) * sigma, 0.0)
+    slack = jnp.where(infeas, s * sigma, 0.0)
     u, lam = _qp_kkt.polish(u_ref, A, b + slack, lo, hi, rows, ~(clo | chi), clo)
+    # The polish is exact when the pattern's rows are independent on its free
+    # coordinates. When they are not (two slackened rows fixing one free
+    # coordinate), its least-squares multipliers can come out negative and
+    # be clipped away; the active-set iterate itself is then the better
+    # answer, so keep whichever of the two satisfies the rows better.
+    u_gi = jnp.clip(x * sigma, lo, hi)
+    lam_gi = lam_all[:k] * sigma * inv_n
+
+    def row_error(v):
+        return jnp.max(jnp.maximum(0.0, -(A @ v + b + slack)) * inv_n)
+
+    # Written so that a non-finite polish also falls back (seen once in 3,000
+    # vmapped float32 instances, on a nearly singular pattern, not unbatched).
+    use_gi = ~(row_error(u) <= 4 * row_error(u_gi) + 64 * jnp.finfo(dt).eps * sigma)
+    use_gi = use_gi & jnp.all(jnp.isfinite(u_gi)) & jnp.all(jnp.isfinite(lam_gi))
+    u = jnp.where(use_gi, u_gi, u)
+    lam = jnp.where(use_gi, lam_gi, lam)
     return u, lam, feasible, slack
 
 
