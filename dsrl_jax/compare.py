@@ -39,7 +39,8 @@ def pending_trainings(config: Config, out_dir, seeds: int = 5, modes=MODES,
         run_dir = out_dir / mode
         mode_config = config.override(shield=mode)
         saved = run_dir / "config.json"
-        stale = saved.exists() and json.loads(saved.read_text()) != same_form(mode_config)
+        stale = saved.exists() and (saved_form(json.loads(saved.read_text()))
+                                    != same_form(mode_config))
         if stale:
             log(f"[{mode}] {run_dir} was trained with another config: retraining")
         if force or stale or not (run_dir / "summary.json").exists():
@@ -101,6 +102,16 @@ def compare(config: Config, out_dir, seeds: int = 5, modes=MODES, episodes_eval:
 def same_form(config: Config) -> dict:
     """The config as its JSON file reads back (tuples as lists), for comparisons."""
     return json.loads(config.to_json())
+
+
+def saved_form(saved: dict) -> dict | None:
+    """A stored config dict rebuilt through ``Config``: fields added since it
+    was written take their defaults, so a run made before a new field whose
+    default keeps the old behaviour still matches. None if it no longer loads."""
+    try:
+        return same_form(Config.from_dict(saved))
+    except (KeyError, TypeError, ValueError):
+        return None
 
 
 def table_rows(results: dict, prefix: str = "") -> list[str]:

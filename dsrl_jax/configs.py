@@ -112,7 +112,10 @@ class Config:
     def from_dict(cls, data: dict[str, Any]) -> Config:
         data = dict(data)
         env_cls = envs.ENVIRONMENTS[data["env"]].config_cls
-        data["env_config"] = _build(env_cls, data["env_config"])
+        # A config saved before a field existed gets the value that reproduces
+        # its run, not today's default (which may differ per env).
+        env_values = {**_LEGACY_ENV_FIELDS, **data["env_config"]}
+        data["env_config"] = _build(env_cls, env_values)
         data["ddpg"] = _build(DDPGConfig, data["ddpg"])
         return cls(**{k: _tupled(v) for k, v in data.items()})
 
@@ -133,6 +136,11 @@ class Config:
         if flat["env"] != self.env:  # a different env brings its own defaults
             flat["env_config"] = dataclasses.asdict(get(flat["env"]).env_config)
         return Config.from_dict(flat)
+
+
+# Env fields added after run folders were first written, with the value that
+# the older runs effectively used.
+_LEGACY_ENV_FIELDS: dict[str, Any] = {"ambiguity_dims": None}
 
 
 def _tupled(value):

@@ -85,7 +85,8 @@ def radius_estimate(key: jax.Array, rho, std, num_samples: int = 4096) -> jax.Ar
 def robust_rows(env, x, center, kappa, radius, inner_steps: int = 8):
     """Rows tightened to their worst case over ``||w - center|| <= radius``.
 
-    Relative degree 1: the row's ``b`` is affine in w and ``A`` does not
+    The ball is restricted to ``env.config.ambiguity_dims`` (all components
+    by default). Relative degree 1: the row's ``b`` is affine in w and ``A`` does not
     depend on it, so ``inf_w b_j(w) = b_j(center) - radius ||db_j/dw||``
     exactly. Relative degree 2: ``b_j`` is quadratic in w; we take
     ``inner_steps`` projected (normalised) gradient-descent steps on each
@@ -100,7 +101,9 @@ def robust_rows(env, x, center, kappa, radius, inner_steps: int = 8):
     margin = env.discretisation_margin(x, center, radius)
     A_c, b_c = cbf.constraint_rows(env, x, center, kappa, discretisation=False)
     row_b = lambda w: cbf.constraint_rows(env, x, w, kappa, discretisation=False)[1]  # noqa: E731
-    jac = jax.jacfwd(row_b)(center)  # (k, n)
+    # Only the ambiguity set's components of w can move (env.ambiguity_mask).
+    mask = env.ambiguity_mask.astype(center.dtype)
+    jac = jax.jacfwd(row_b)(center) * mask  # (k, n)
     gnorm = jnp.linalg.norm(jac, axis=-1)
     safe = jnp.where(gnorm > 0, gnorm, 1.0)
     worst = center[None, :] - radius * jac / safe[:, None]  # first-order worst per row
@@ -109,7 +112,7 @@ def robust_rows(env, x, center, kappa, radius, inner_steps: int = 8):
 
     def refine(j, w_j):
         def body(_, w):
-            g = jax.grad(lambda w_: row_b(w_)[j])(w)
+            g = jax.grad(lambda w_: row_b(w_)[j])(w) * mask
             return ascent_step(w, -g, center, radius, radius / 4.0)
 
         return jax.lax.fori_loop(0, inner_steps, body, w_j)

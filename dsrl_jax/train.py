@@ -88,7 +88,7 @@ def make_train_fns(config: Config) -> TrainFns:
         buffer = buffer_init(_example_transition(env), config.buffer_capacity)
         omega = center
         if learn_omega:  # Algorithm 1: initialise a random omega (in the ball)
-            omega = dro.sample_in_ball(k_omega, center, radius)
+            omega = dro.sample_in_ball(k_omega, center, radius, env.config.ambiguity_dims)
         return TrainState(learner, buffer, omega, k_run)
 
     def actor_fn(learner):
@@ -103,6 +103,8 @@ def make_train_fns(config: Config) -> TrainFns:
             x0s = jax.vmap(env.sample_initial_state)(jax.random.split(k_x, config.omega_samples))
             omega0s = buffer_sample(buffer, k_w, config.omega_samples).omega0
             loss, grad = jax.value_and_grad(omega_loss_of)(omega, learner, x0s, omega0s)
+            # Ascent within the ambiguity set's components only.
+            grad = grad * env.ambiguity_mask
             new = dro.ascent_step(omega, grad, center, radius, config.omega_lr,
                                   config.omega_normalize)
             return new, loss

@@ -34,7 +34,9 @@ def cached_comparison(env: str, seeds: int = SEEDS) -> dict | None:
     if not path.exists():
         return None
     cached = json.loads(path.read_text())
-    if cached.get("config") == compare.same_form(configs.get(env)) and cached["seeds"] == seeds:
+    stored = cached.get("config")
+    same = stored is not None and compare.saved_form(stored) == compare.same_form(configs.get(env))
+    if same and cached["seeds"] == seeds:
         return cached
     print(f"{path} was made with another config or seed count: recomputing")
     return None

@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -95,14 +96,39 @@ def test_robust_rows_keep_the_quad_margin_a_lower_bound():
     assert float(bs.min()) - float(b[0]) <= float(slack[0]) + 1e-3
 
 
-def test_robust_rows_degree_two_is_a_lower_bound():
-    env = envs.make("dubins2")
+@pytest.mark.parametrize("dims", [None, (3, 4, 5)], ids=["whole-ball", "forces-only"])
+def test_robust_rows_degree_two_is_a_lower_bound(dims):
+    env = envs.make("dubins2", ambiguity_dims=dims)
     x = jnp.array([1.0, 0.8, 0.2, 0.5, 0.4, 0.0])
     centre, rho = jnp.zeros(6), 0.3
     _, b = dro.robust_rows(env, x, centre, (1.0, 1.0), rho)
     rng = np.random.default_rng(2)
-    d = rng.normal(size=(5000, 6))
+    d = rng.normal(size=(5000, 6)) * np.asarray(env.ambiguity_mask)
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     bs = jax.vmap(lambda w: cbf.constraint_rows(env, x, w, (1.0, 1.0))[1])(
         jnp.asarray(rho * d, jnp.float32))
     assert float(b[0]) <= float(bs.min()) + 1e-4
+    if dims is not None:  # the restricted set is smaller, so its worst case is milder
+        _, b_all = dro.robust_rows(envs.make("dubins2", ambiguity_dims=None), x, centre,
+                                   (1.0, 1.0), rho)
+        assert float(b_all[0]) < float(b[0]) - 1e-3
+
+
+def test_robust_rows_restricted_to_ambiguity_dims_equal_brute_force():
+    """Degree 1 with the set on w_x only: the exact worst case over a segment."""
+    env = envs.make("dubins1", ambiguity_dims=(0,))
+    x = jnp.array([1.2, 0.7, 0.3])
+    centre, rho = jnp.array([0.02, -0.01, 0.0]), 0.4
+    _, b = dro.robust_rows(env, x, centre, 1.0, rho)
+    ts = jnp.linspace(-rho, rho, 2001)
+    ws = centre + ts[:, None] * jnp.array([1.0, 0.0, 0.0])
+    bs = jax.vmap(lambda w: cbf.constraint_rows(env, x, w, 1.0)[1])(ws)
+    np.testing.assert_allclose(float(b[0]), float(bs.min()), atol=1e-5)
+    _, b_all = dro.robust_rows(envs.make("dubins1"), x, centre, 1.0, rho)
+    assert float(b_all[0]) < float(b[0]) - 1e-3  # the whole ball also moves w_y
+
+
+def test_ambiguity_dims_are_validated():
+    for bad in [(), (3,), (0, 0)]:
+        with pytest.raises(ValueError, match="ambiguity_dims"):
+            envs.make("dubins1", ambiguity_dims=bad)

@@ -75,6 +75,10 @@ class EnvConfig:
         eval_shift: size of the mean shift used by evaluation (default rho).
         shift_dims: the components of w that move the barriers; evaluation
             shifts the prior mean in directions spanning these.
+        ambiguity_dims: the components of w the ambiguity set may move (the
+            learned omega, the robust shield's worst case); None: all. A
+            model that is exact in some components (a position's derivative
+            is the velocity) keeps them at the prior mean.
         kappa: default linear class-K gain(s) of the CBF rows.
     """
 
@@ -91,6 +95,7 @@ class EnvConfig:
     rho: float = 0.35
     eval_shift: float | None = None
     shift_dims: tuple[int, ...] = ()
+    ambiguity_dims: tuple[int, ...] | None = None
     kappa: float | tuple[float, float] = 1.0
 
     state_size: int = dataclasses.field(default=0, init=False, repr=False)
@@ -124,6 +129,11 @@ class EnvConfig:
         if not self.shift_dims or any(not 0 <= d < n for d in self.shift_dims):
             raise ValueError(f"shift_dims must be non-empty indices in [0, {n}), got "
                              f"{self.shift_dims}")
+        if self.ambiguity_dims is not None and (
+                not self.ambiguity_dims or any(not 0 <= d < n for d in self.ambiguity_dims)
+                or len(set(self.ambiguity_dims)) != len(self.ambiguity_dims)):
+            raise ValueError(f"ambiguity_dims must be None or distinct indices in [0, {n}), "
+                             f"got {self.ambiguity_dims}")
         kappas = self.kappa if isinstance(self.kappa, tuple) else (self.kappa,)
         if len(kappas) not in (1, 2) or any(not k > 0 for k in kappas):
             raise ValueError(f"kappa must be a positive scalar or pair, got {self.kappa}")
@@ -228,6 +238,14 @@ class ControlAffineEnv(Env, abc.ABC):
     @property
     def disturbance_std(self) -> jax.Array:
         return jnp.asarray(self.config.disturbance_std, dtype=jnp.float32)
+
+    @property
+    def ambiguity_mask(self) -> jax.Array:
+        """(n,) 1 on the components of w the ambiguity set may move, else 0."""
+        dims = self.config.ambiguity_dims
+        if dims is None:
+            return jnp.ones((self.state_size,), jnp.float32)
+        return jnp.zeros((self.state_size,), jnp.float32).at[jnp.asarray(dims)].set(1.0)
 
     def vector_field(self, x: jax.Array, u: jax.Array) -> jax.Array:
         """Undisturbed ``f(x) + g(x) u``."""

@@ -142,6 +142,17 @@ class Dubins2Config(DubinsConfig):
     disturbance_mean: tuple[float, ...] = (0.0,) * 6
     disturbance_std: tuple[float, ...] = (0.0, 0.0, 0.0, 0.03, 0.03, 0.03)
     shift_dims: tuple[int, ...] = (3, 4)
+    # A force shift of 0.35 (the old default) barely mattered: policies trained
+    # with the nominal shield violated in 1% of the worst-shift episodes (4% at
+    # 0.61, 12.5% at 0.7 in the violation-vs-shift sweep, 55% at 0.85 in a
+    # 16-episode probe). At 0.8 it was 35% (32 episodes per seed), so the shift
+    # matters; it is also 80% of the control authority, which makes reaching
+    # the goal under it hard.
+    rho: float = 0.8
+    # The kinematics p' = v are exact; only the forces are uncertain. With the
+    # whole 6-D ball the learned omega put most of its length on the
+    # position rates (about 0.3 of 0.35), a drift the prior never has.
+    ambiguity_dims: tuple[int, ...] | None = (3, 4, 5)
     kappa: float | tuple[float, float] = (1.0, 1.0)
     velocity_weight: float = 0.5
     goal_velocity: tuple[float, float] = (0.0, 0.0)

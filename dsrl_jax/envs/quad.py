@@ -192,6 +192,7 @@ class Quad2Config(QuadConfig):
     disturbance_mean: tuple[float, ...] = (0.0,) * 6
     disturbance_std: tuple[float, ...] = (0.0, 0.0, 0.0, 0.03, 0.03, 0.03)
     shift_dims: tuple[int, ...] = (3, 4, 5)
+    ambiguity_dims: tuple[int, ...] | None = (3, 4, 5)  # forces only; r' = v is exact
     kappa: float | tuple[float, float] = (1.0, 1.0)
     velocity_weight: float = 0.05
     state_size: int = dataclasses.field(default=6, init=False, repr=False)
