@@ -59,6 +59,13 @@ def _train(args) -> int:
     from dsrl_jax import runner
 
     if args.resume:
+        # A resumed run continues with the config saved in its folder; an
+        # override given here would be silently ignored, so refuse it.
+        given = [flag for flag, value in (("--set", args.set), ("--shield", args.shield),
+                                          ("--episodes", args.episodes)) if value]
+        if given:
+            raise UsageError(f"--resume continues a run with its saved config.json; "
+                             f"{', '.join(given)} cannot change it (start a new --out instead)")
         run_dir, config = Path(args.resume), None
     else:
         config = build_config(args.env, args.shield, args.episodes, args.set)

@@ -192,6 +192,8 @@ def test_sharded_seeds_match_one_device(tmp_path):
         (["train", "--set", "episodes"], "field=value"),
         (["train", "--set", "env.dt=0"], "dt must be"),
         (["train", "--set", "omega_lr=-0.1"], "omega_lr"),
+        (["train", "--resume", "runs/x", "--set", "episodes=9"], "--resume continues"),
+        (["train", "--resume", "runs/x", "--shield", "dsrl"], "--shield cannot change"),
     ],
 )
 def test_cli_bad_input_exits_2_with_one_line(argv, match, capsys):

@@ -185,6 +185,10 @@ class Quad2Config(QuadConfig):
 
     Attributes:
         velocity_weight: weight of ``-||r'||^2`` (learning to touch down slowly).
+
+    The inherited ``discrete_time_margin`` has no effect here: the degree-2
+    rows have no discrete-time margin yet, and the zero-order-hold step can
+    cross h = 0 while they hold (docs/method.md, "Status").
     """
 
     start: tuple[float, ...] = (5.0, 0.0, 6.0, 0.0, 0.0, 0.0)
