@@ -4,7 +4,8 @@ Run: .venv/bin/python -m benchmarks.qp_float32_accuracy
 Prints, per (k, m) group of 4,000 random instances (the generator of
 tests/test_qp.py, rounded to float32 first so both precisions see the same
 data), the worst |u32 - u64| on feasible and infeasible instances and, for
-infeasible ones, the excess squared violation of u32 relative to u64's.
+infeasible ones, the excess norm of the row violations of u32 relative to
+u64's (floored at 1e-6, about 8 float32 eps of the data).
 """
 
 from __future__ import annotations

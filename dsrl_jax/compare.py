@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import NamedTuple
 
 from dsrl_jax import evaluate, runner
-from dsrl_jax.configs import Config
+from dsrl_jax.configs import LEGACY_ENV_FIELDS, Config
 from dsrl_jax.policy import load_policy
 from dsrl_jax.shield import MODES
 
@@ -105,13 +105,21 @@ def same_form(config: Config) -> dict:
 
 
 def saved_form(saved: dict) -> dict | None:
-    """A stored config dict rebuilt through ``Config``: fields added since it
-    was written take their defaults, so a run made before a new field whose
-    default keeps the old behaviour still matches. None if it no longer loads."""
+    """A stored config dict rebuilt through ``Config``, for staleness checks.
+
+    Env fields listed in ``configs.LEGACY_ENV_FIELDS`` (added later, with the
+    value older runs used) are filled in, so such runs still match. Any other
+    missing field means the run predates it and is stale (None), as is a
+    config that no longer loads.
+    """
     try:
-        return same_form(Config.from_dict(saved))
+        full = same_form(Config.from_dict(saved))
     except (KeyError, TypeError, ValueError):
         return None
+    missing = set(full) - set(saved)
+    for section, legacy in (("env_config", set(LEGACY_ENV_FIELDS)), ("ddpg", set())):
+        missing |= set(full[section]) - set(saved.get(section, {})) - legacy
+    return None if missing else full
 
 
 def table_rows(results: dict, prefix: str = "") -> list[str]:

@@ -114,7 +114,7 @@ class Config:
         env_cls = envs.ENVIRONMENTS[data["env"]].config_cls
         # A config saved before a field existed gets the value that reproduces
         # its run, not today's default (which may differ per env).
-        env_values = {**_LEGACY_ENV_FIELDS, **data["env_config"]}
+        env_values = {**LEGACY_ENV_FIELDS, **data["env_config"]}
         data["env_config"] = _build(env_cls, env_values)
         data["ddpg"] = _build(DDPGConfig, data["ddpg"])
         return cls(**{k: _tupled(v) for k, v in data.items()})
@@ -140,7 +140,7 @@ class Config:
 
 # Env fields added after run folders were first written, with the value that
 # the older runs effectively used.
-_LEGACY_ENV_FIELDS: dict[str, Any] = {"ambiguity_dims": None}
+LEGACY_ENV_FIELDS: dict[str, Any] = {"ambiguity_dims": None}
 
 
 def _tupled(value):

@@ -3,7 +3,8 @@
 `solve(u_ref, A, b, lo, hi)` returns the minimiser of ||u - u_ref||^2 subject
 to lo <= u <= hi and A u + b >= 0 (k rows, k in 0..8; m in 1..8), together
 with a `QPInfo`. It is exact -- a finite method followed by an exact linear
-solve on the identified active pattern, never an iteration to a tolerance:
+solve on the identified active pattern; tolerances only guard the finite
+methods against rounding, they do not stop a convergent iteration early:
 
 * k = 0: u = clip(u_ref, lo, hi).
 * k = 1 (the hot path): the 1-D dual is solved in closed form from the 2m
@@ -14,7 +15,10 @@ solve on the identified active pattern, never an iteration to a tolerance:
   objective, so no active set repeats: the method is finite, and at most
   (k + 2m) constraints can be added or dropped between repeats of a
   strictly larger objective. The final multipliers are recomputed by one
-  pseudo-inverse solve of the reduced KKT system of the active pattern.
+  pseudo-inverse (SVD) solve of the reduced KKT system of the active
+  pattern; where that pattern's rows are dependent on its free coordinates
+  and the solve satisfies the rows worse than the active-set iterate, the
+  iterate (and its multipliers) is kept instead.
 
 Infeasible problems (box ∩ rows empty) return the least-violation action:
 the exact minimiser over the box of sum_j max(0, -(a_j u + b_j))^2, ties
@@ -87,7 +91,9 @@ def _solve_rows(u_ref, A, b, lo, hi):
     norms = jnp.linalg.norm(A, axis=1)
     nz = norms > 0
     inv_n = jnp.where(nz, 1.0 / jnp.where(nz, norms, 1.0), 1.0)
-    sigma = jnp.maximum(jnp.max(jnp.abs(jnp.concatenate([u_ref, lo, hi]))),
+    # The data's scale includes each row's distance from the origin, |b_j|/|a_j|:
+    # with u_ref = lo = hi = 0 alone it fell to `tiny` and b / sigma overflowed.
+    sigma = jnp.maximum(jnp.max(jnp.abs(jnp.concatenate([u_ref, lo, hi, b * inv_n]))),
                         jnp.finfo(dt).tiny)
     # Unit rows and unit-size data make the method's tolerances meaningful.
     An, bn = A * inv_n[:, None], b * inv_n / sigma
@@ -124,6 +130,11 @@ def _solve_rows(u_ref, A, b, lo, hi):
 
     init = (jnp.zeros(k + 2 * m, bool), x0, jnp.zeros(k + 2 * m, dt), jnp.zeros((), bool),
             jnp.zeros(k, dt))
+    # The second projection can stop "infeasible" on the slackened rows when
+    # s* is a few eps too small (0.3-0.8% of infeasible instances). Its
+    # iterate stays a fallback candidate: it is taken only if it violates the
+    # rows less than the polish, and on the benchmark's degenerate k = 2, m = 3
+    # data that choice is what keeps the worst error at 1.8e-4 (9.2e-4 without).
     (W, x, lam_all, infeas, s), _ = jax.lax.scan(phase, init, jnp.arange(2) > 0)
     feasible = ~infeas | (jnp.max(s * inv_n) <= tol)
     rows, clo, chi = W[:k], W[k:k + m], W[k + m:] & ~W[k:k + m]

@@ -12,7 +12,7 @@ If the violations vanish with the true mean, the single learned omega simply
 points elsewhere: one omega covers one direction of the ball, not all of them.
 
 Run: .venv/bin/python -m experiments.diagnose_direction --env quad
-Writes results/diagnose_direction_<env>.json.
+Writes results/diagnose_direction_<env>.json and a committed copy in docs/results/.
 """
 
 from __future__ import annotations
@@ -26,6 +26,7 @@ import numpy as np
 from dsrl_jax import evaluate as ev
 from dsrl_jax import load_policy
 from experiments.common import RESULTS, env_dir, write_json
+from experiments.make_table import COMMITTED
 
 EPISODES = 32
 
@@ -57,6 +58,7 @@ def diagnose(env: str) -> dict:
               f"prior mean {row['prior_mean']['violation_rate']:.0%}", flush=True)
     result = {"env": env, "rho": rho, "episodes": EPISODES, "seeds": rows}
     write_json(RESULTS / f"diagnose_direction_{env}.json", result)
+    write_json(COMMITTED / f"diagnose_direction_{env}.json", result)
     return result
 
 

@@ -116,7 +116,7 @@ def test_robust_rows_degree_two_is_a_lower_bound(dims):
 
 def test_robust_rows_restricted_to_ambiguity_dims_equal_brute_force():
     """Degree 1 with the set on w_x only: the exact worst case over a segment."""
-    env = envs.make("dubins1", ambiguity_dims=(0,))
+    env = envs.make("dubins1", ambiguity_dims=(0,), shift_dims=(0,))
     x = jnp.array([1.2, 0.7, 0.3])
     centre, rho = jnp.array([0.02, -0.01, 0.0]), 0.4
     _, b = dro.robust_rows(env, x, centre, 1.0, rho)
@@ -129,6 +129,6 @@ def test_robust_rows_restricted_to_ambiguity_dims_equal_brute_force():
 
 
 def test_ambiguity_dims_are_validated():
-    for bad in [(), (3,), (0, 0)]:
+    for bad in [(), (3,), (0, 0), (0,)]:  # (0,): the shift_dims (0, 1) reach outside
         with pytest.raises(ValueError, match="ambiguity_dims"):
             envs.make("dubins1", ambiguity_dims=bad)

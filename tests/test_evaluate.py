@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dsrl_jax import cli, evaluate, load_policy, runner
+from dsrl_jax import cli, configs, evaluate, load_policy, runner
 from tests.test_train import tiny
 
 
@@ -118,3 +118,23 @@ def test_compare_in_two_processes_gives_the_numbers_of_one(tmp_path):
     assert sum("another config: retraining" in line for line in logs) == 1
     with pytest.raises(ValueError, match="jobs"):
         compare.compare(cfg, tmp_path / "three", jobs=0, **kw)
+
+
+def test_saved_configs_match_only_when_nothing_but_legacy_fields_is_missing():
+    """Staleness of stored run configs: a field added later with its legacy
+    value (ambiguity_dims: None) still matches; any other missing field, or a
+    legacy value that differs from today's default, does not."""
+    from dsrl_jax import compare
+
+    d1 = compare.same_form(configs.get("dubins1"))
+    old = {**d1, "env_config": {k: v for k, v in d1["env_config"].items()
+                                if k != "ambiguity_dims"}}
+    assert compare.saved_form(old) == d1  # dubins1's default is the legacy None
+    d2 = compare.same_form(configs.get("dubins2"))
+    old2 = {**d2, "env_config": {k: v for k, v in d2["env_config"].items()
+                                 if k != "ambiguity_dims"}}
+    assert compare.saved_form(old2) != d2  # dubins2 now restricts the ball: stale
+    no_gamma = {**d1, "ddpg": {k: v for k, v in d1["ddpg"].items() if k != "gamma"}}
+    assert compare.saved_form(no_gamma) is None
+    assert compare.saved_form({k: v for k, v in d1.items() if k != "omega_lr"}) is None
+    assert compare.saved_form({**d1, "env": "cartpole"}) is None

@@ -151,15 +151,20 @@ def test_float32_matches_float64(k, m):
     assert np.all(err[feas] <= bound[feas])
 
 
-@pytest.mark.parametrize("k,m,seed", [(2, 3, 12), (3, 2, 13), (3, 6, 14)])
-def test_float32_infeasible_matches_float64(k, m, seed):
+@pytest.mark.parametrize("k,m,seed,degenerate,n", [
+    (2, 3, 12, False, 3000), (3, 2, 13, False, 3000), (3, 6, 14, False, 3000),
+    # Degenerate data (the accuracy benchmark's k = 2, m = 3 group) is where the
+    # polish's fallback to the active-set iterate matters: without it the worst
+    # error here was 9.2e-4.
+    (2, 3, 203, True, 4000)])
+def test_float32_infeasible_matches_float64(k, m, seed, degenerate, n):
     """The float32 least-violation action: its violation is minimal to float32
     accuracy on every instance, and it is the float64 tie-break point on
     nearly all. The tie-break set is a thin face whose position can hinge on
     a near-zero coefficient (du/ds* ~ 1/a_ij), so a few instances move by
     more than 1e-4 while their violation stays minimal."""
     rng = np.random.default_rng(seed)
-    data = [x.astype(np.float32) for x in make_instances(rng, 3000, k, m, degenerate=False)]
+    data = [x.astype(np.float32) for x in make_instances(rng, n, k, m, degenerate=degenerate)]
     d64 = [x.astype(np.float64) for x in data]
     with jax.enable_x64(True):
         u64, info64 = batched_solve()(*d64)
@@ -171,15 +176,33 @@ def test_float32_infeasible_matches_float64(k, m, seed):
     assert np.array_equal(~np.asarray(info32.feasible), infeas)
     A, b = d64[1], d64[2]
 
-    def violation(u):
-        return np.sum(np.maximum(0, -(np.einsum("nkm,nm->nk", A, u) + b)) ** 2, axis=1)
+    def violation(u):  # norm of the row violations
+        return np.linalg.norm(np.maximum(0, -(np.einsum("nkm,nm->nk", A, u) + b)), axis=1)
 
-    excess = (violation(u32) - violation(u64))[infeas] / violation(u64)[infeas]
+    # Relative to the float64 violation, floored at about 8 float32 eps of the
+    # data's scale (below that float32 cannot resolve a violation).
+    excess = (violation(u32) - violation(u64))[infeas] / (violation(u64)[infeas] + 1e-6)
     assert excess.max() <= 1e-2 and np.quantile(excess, 0.99) <= 1e-4
     slack_err = np.abs(np.asarray(info32.slack) - s64).max(axis=1)[infeas]
     assert np.quantile(slack_err / (1 + s64[infeas].max(axis=1)), 0.99) <= 1e-5
     err = np.abs(u32 - u64).max(axis=1)[infeas]
     assert np.mean(err <= 1e-4) >= 0.99
+    if degenerate:
+        assert err.max() <= 5e-4
+
+
+def test_zero_box_with_large_offsets_float32():
+    """u_ref = lo = hi = 0: the data scale must come from b (it used to be
+    `tiny`, so b / sigma overflowed: NaN slacks, infeasible reported feasible)."""
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(400, 3, 2)).astype(np.float32)
+    z = np.zeros((400, 2), np.float32)
+    for scale in (10.0, 1e3):
+        b = (rng.normal(size=(400, 3)) * scale).astype(np.float32)
+        u, info = batched_solve()(z, A, b, z, z)
+        assert np.isfinite(np.asarray(info.slack)).all() and np.all(np.asarray(u) == 0)
+        np.testing.assert_array_equal(np.asarray(info.feasible), ~(b < 0).any(axis=1))
+        np.testing.assert_allclose(info.slack, np.maximum(0, -b), rtol=1e-5, atol=1e-5 * scale)
 
 
 @jax.jit

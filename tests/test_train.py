@@ -26,7 +26,7 @@ def tiny(shield="nominal", episodes=4, **kw):
 
 
 def test_learned_omega_stays_in_the_ambiguity_dims():
-    cfg = tiny("dsrl", **{"env.ambiguity_dims": (1,), "omega_steps": 2})
+    cfg = tiny("dsrl", **{"env.ambiguity_dims": (1,), "env.shift_dims": (1,), "omega_steps": 2})
     _, metrics = jax.jit(jax.vmap(train.make_train(cfg)))(runner.seed_keys(0, 2))
     omega = np.asarray(metrics["omega"])  # (seeds, episodes, 3); the prior mean is 0
     assert np.all(omega[..., [0, 2]] == 0.0)

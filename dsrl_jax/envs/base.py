@@ -134,6 +134,11 @@ class EnvConfig:
                 or len(set(self.ambiguity_dims)) != len(self.ambiguity_dims)):
             raise ValueError(f"ambiguity_dims must be None or distinct indices in [0, {n}), "
                              f"got {self.ambiguity_dims}")
+        if self.ambiguity_dims is not None and not set(self.shift_dims) <= set(
+                self.ambiguity_dims):
+            # The evaluation's shift of size rho must be one the set contains.
+            raise ValueError(f"shift_dims {self.shift_dims} must lie within ambiguity_dims "
+                             f"{self.ambiguity_dims}")
         kappas = self.kappa if isinstance(self.kappa, tuple) else (self.kappa,)
         if len(kappas) not in (1, 2) or any(not k > 0 for k in kappas):
             raise ValueError(f"kappa must be a positive scalar or pair, got {self.kappa}")
