@@ -39,8 +39,7 @@ def pending_trainings(config: Config, out_dir, seeds: int = 5, modes=MODES,
         run_dir = out_dir / mode
         mode_config = config.override(shield=mode)
         saved = run_dir / "config.json"
-        stale = saved.exists() and (saved_form(json.loads(saved.read_text()))
-                                    != same_form(mode_config))
+        stale = saved.exists() and not is_current(json.loads(saved.read_text()), mode_config)
         if stale:
             log(f"[{mode}] {run_dir} was trained with another config: retraining")
         if force or stale or not (run_dir / "summary.json").exists():
@@ -120,6 +119,11 @@ def saved_form(saved: dict) -> dict | None:
     for section, legacy in (("env_config", set(LEGACY_ENV_FIELDS)), ("ddpg", set())):
         missing |= set(full[section]) - set(saved.get(section, {})) - legacy
     return None if missing else full
+
+
+def is_current(saved: dict, config: Config) -> bool:
+    """Whether a stored config dict is ``config`` (see ``saved_form``)."""
+    return saved_form(saved) == same_form(config)
 
 
 def table_rows(results: dict, prefix: str = "") -> list[str]:

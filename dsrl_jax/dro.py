@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 
 from dsrl_jax import cbf
+from dsrl_jax.envs.base import components_mask
 
 
 def project_ball(omega: jax.Array, center: jax.Array, radius) -> jax.Array:
@@ -32,7 +33,7 @@ def project_ball(omega: jax.Array, center: jax.Array, radius) -> jax.Array:
 def sample_in_ball(key: jax.Array, center: jax.Array, radius, dims=None) -> jax.Array:
     """A uniformly random point of the ball (restricted to ``dims`` if given)."""
     n = center.shape[0]
-    mask = jnp.ones(n) if dims is None else jnp.zeros(n).at[jnp.asarray(dims)].set(1.0)
+    mask = components_mask(n, dims)
     k_dir, k_rad = jax.random.split(key)
     direction = jax.random.normal(k_dir, (n,)) * mask
     direction = direction / jnp.maximum(jnp.linalg.norm(direction), 1e-12)

@@ -35,8 +35,8 @@ def cached_comparison(env: str, seeds: int = SEEDS) -> dict | None:
         return None
     cached = json.loads(path.read_text())
     stored = cached.get("config")
-    same = stored is not None and compare.saved_form(stored) == compare.same_form(configs.get(env))
-    if same and cached["seeds"] == seeds:
+    if stored is not None and compare.is_current(stored, configs.get(env)) and \
+            cached["seeds"] == seeds:
         return cached
     print(f"{path} was made with another config or seed count: recomputing")
     return None

@@ -149,6 +149,13 @@ class EnvConfig:
         return self.rho if self.eval_shift is None else self.eval_shift
 
 
+def components_mask(n: int, dims: Sequence[int] | None) -> jax.Array:
+    """(n,) float mask: 1 on ``dims`` (every component when None), else 0."""
+    if dims is None:
+        return jnp.ones((n,), jnp.float32)
+    return jnp.zeros((n,), jnp.float32).at[jnp.asarray(dims)].set(1.0)
+
+
 class ControlAffineEnv(Env, abc.ABC):
     """A brax ``Env`` over a control-affine system with barrier functions.
 
@@ -247,10 +254,7 @@ class ControlAffineEnv(Env, abc.ABC):
     @property
     def ambiguity_mask(self) -> jax.Array:
         """(n,) 1 on the components of w the ambiguity set may move, else 0."""
-        dims = self.config.ambiguity_dims
-        if dims is None:
-            return jnp.ones((self.state_size,), jnp.float32)
-        return jnp.zeros((self.state_size,), jnp.float32).at[jnp.asarray(dims)].set(1.0)
+        return components_mask(self.state_size, self.config.ambiguity_dims)
 
     def vector_field(self, x: jax.Array, u: jax.Array) -> jax.Array:
         """Undisturbed ``f(x) + g(x) u``."""
