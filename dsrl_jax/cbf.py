@@ -13,6 +13,11 @@ The disturbance w is treated as a constant parameter (the episode's w is held
 fixed), so it has no time derivative in psi1's derivative. All Lie
 derivatives come from ``jax.jacfwd`` of the env's own ``barriers`` and
 ``dynamics``: nothing is hand-coded per environment.
+
+These rows hold the continuous-time condition at the sampling instant only.
+An env whose zero-order-hold step can cross ``h = 0`` while they hold
+supplies its own rows for the sampled plant (``sampled_data_rows``, used
+by ``quad2``) and/or a margin (``discretisation_margin``, used by ``quad``).
 """
 
 from __future__ import annotations
@@ -53,19 +58,41 @@ def constraint_rows(
         x: physical state (n,).
         omega: disturbance estimate w_hat (n,) that the rows account for.
         kappa: scalar class-K gain, or a pair (k1, k2) for relative degree 2.
-        discretisation: subtract the env's ``discretisation_margin`` (the
-            bound on the zero-order-hold step's higher-order terms; zero
-            for envs that define none).
+        discretisation: use the rows of the zero-order-hold plant: the env's
+            ``sampled_data_rows`` where it defines them, minus its
+            ``discretisation_margin`` (the bound on the step's terms the
+            rows leave out; zero for envs that define none). False: the
+            paper's continuous-time rows.
 
     Returns:
         ``A`` (k, m) and ``b`` (k,), differentiable in ``x``, ``omega`` and
         ``kappa``; jit/vmap/grad-composable.
+    """
+    A, b = unmargined_rows(env, x, omega, kappa, discretisation)
+    if discretisation:
+        b = b - env.discretisation_margin(x, omega, kappa=kappa).astype(b.dtype)
+    return A, b
+
+
+def unmargined_rows(env, x, omega, kappa, discretisation: bool = True):
+    """``constraint_rows`` before the margin is subtracted.
+
+    The robust shield takes the worst case of these over the ambiguity ball
+    and subtracts the margin at the ball's own worst case.
     """
     n = env.state_size
     if jnp.shape(x) != (n,) or jnp.shape(omega) != (n,):
         raise ValueError(
             f"x and omega must have shape ({n},), got {jnp.shape(x)} and {jnp.shape(omega)}"
         )
+    sampled = env.sampled_data_rows(x, omega, kappa) if discretisation else None
+    if sampled is not None:
+        return sampled
+    return continuous_rows(env, x, omega, kappa)
+
+
+def continuous_rows(env, x, omega, kappa) -> tuple[jax.Array, jax.Array]:
+    """The continuous-time CBF/HOCBF rows of the module docstring (no margin)."""
     degrees = tuple(env.relative_degrees)
     if not degrees or any(r not in (1, 2) for r in degrees):
         raise ValueError(f"need one relative degree (1 or 2) per barrier, got {degrees}")
@@ -89,8 +116,6 @@ def constraint_rows(
     branch = {r: i for i, r in enumerate(sorted(set(degrees)))}
     A = jnp.stack([rows_a[branch[r]][j] for j, r in enumerate(degrees)])
     b = jnp.stack([rows_b[branch[r]][j] for j, r in enumerate(degrees)])
-    if discretisation:
-        b = b - env.discretisation_margin(x, omega).astype(b.dtype)
     return A, b
 
 

@@ -99,9 +99,9 @@ def robust_rows(env, x, center, kappa, radius, inner_steps: int = 8):
     degrees = tuple(env.relative_degrees)
     # The env's discretisation margin is not affine in w; it is taken at its
     # own worst case over the ball (``radius``) and subtracted at the end.
-    margin = env.discretisation_margin(x, center, radius)
-    A_c, b_c = cbf.constraint_rows(env, x, center, kappa, discretisation=False)
-    row_b = lambda w: cbf.constraint_rows(env, x, w, kappa, discretisation=False)[1]  # noqa: E731
+    margin = env.discretisation_margin(x, center, radius, kappa=kappa)
+    A_c, b_c = cbf.unmargined_rows(env, x, center, kappa)
+    row_b = lambda w: cbf.unmargined_rows(env, x, w, kappa)[1]  # noqa: E731
     # Only the ambiguity set's components of w can move (env.ambiguity_mask).
     mask = env.ambiguity_mask.astype(center.dtype)
     jac = jax.jacfwd(row_b)(center) * mask  # (k, n)
@@ -121,7 +121,7 @@ def robust_rows(env, x, center, kappa, radius, inner_steps: int = 8):
     k = len(degrees)
     worst = jax.vmap(refine)(jnp.arange(k), worst)
     rows = jax.vmap(lambda j, w: tuple(
-        r[j] for r in cbf.constraint_rows(env, x, w, kappa, discretisation=False)))
+        r[j] for r in cbf.unmargined_rows(env, x, w, kappa)))
     A_w, b_w = rows(jnp.arange(k), worst)
     first_order = b_c - radius * gnorm
     # Degree-1 rows: the closed form is exact. Degree-2 rows: the smaller of

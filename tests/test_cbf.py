@@ -204,3 +204,100 @@ def test_quad_rows_give_discrete_time_safety_only_with_the_margin(margin):
         assert worst >= -1e-9
     else:
         assert worst < -1e-3
+
+
+def _quad2_cases(env, rng, count, w_scale=0.1):
+    """Double-integrator states near the cone's surface, box actions, disturbances."""
+    r = _cone_states(env, rng, count) + np.asarray(env.config.apex)
+    v = rng.normal(scale=2.0, size=(count, 3))
+    lo, hi = np.asarray(env.config.action_low), np.asarray(env.config.action_high)
+    u = rng.uniform(lo, hi, size=(count, 3))
+    w = rng.normal(scale=w_scale, size=(count, 6))
+    return jnp.asarray(np.c_[r, v]), jnp.asarray(u), jnp.asarray(w)
+
+
+@pytest.mark.parametrize("sampled", [True, False], ids=["sampled-data", "continuous"])
+def test_quad2_rows_keep_the_sampled_plant_safe(sampled):
+    """The two implications that make quad2's row a discrete-time HOCBF.
+
+    (1) psi~(x) >= 0 implies h(x+) >= (1 - k1 dt) h(x) for every box action;
+    (2) a satisfied row implies psi~(x+) >= (1 - k2 dt) psi~(x). Both on the
+    real RK4 step (exact for the double integrator), with w on all six
+    components. The paper's continuous-time row does not give (2).
+    """
+    env = envs.make("quad2", discrete_time_margin=sampled, cone_apex_depth=0.5,
+                    kappa=(1.5, 2.0))
+    k1, k2 = 1.5, 2.0
+    rng = np.random.default_rng(7)
+    with jax.enable_x64(True):
+        xs, us, ws = _quad2_cases(env, rng, 6000)
+
+        def check(x, u, w):
+            A, b = cbf.constraint_rows(env, x, w, (k1, k2))
+            x_next = env.transition(x, u, w)
+            h, h_next = env.barriers(x)[0], env.barriers(x_next)[0]
+            psi, psi_next = env.sampled_barrier(x, w), env.sampled_barrier(x_next, w)
+            return A[0] @ u + b[0], psi, h_next - (1 - k1 * env.dt) * h, psi_next - (
+                1 - k2 * env.dt) * psi
+
+        row, psi, h_gain, psi_gain = map(np.asarray, jax.vmap(check)(xs, us, ws))
+    inside, held = psi >= 0, row >= 0
+    assert inside.sum() > 1000 and held.sum() > 1000
+    assert h_gain[inside].min() >= -1e-9  # (1) does not depend on the row
+    if sampled:
+        assert psi_gain[held].min() >= -1e-9
+        # The row is a lower bound of the change, and a tight one: dt * row
+        # misses psi~'s actual change by the margin's slack only.
+        gap = psi_gain[held] - env.dt * row[held]
+        assert gap.min() >= -1e-9 and np.median(gap) < 0.02
+    else:
+        assert psi_gain[held].min() < -1e-2
+
+
+def test_quad2_robust_rows_hold_for_every_force_in_the_ball():
+    """The robust row, written for the ball's worst force, keeps psi~ (built
+    with the ball's acceleration bound) decreasing at most geometrically for
+    every true force within the radius (forces only: quad2's ambiguity set)."""
+    from dsrl_jax import dro
+
+    env = envs.make("quad2", cone_apex_depth=0.5)
+    k, radius = (1.0, 1.0), 0.4
+    rng = np.random.default_rng(11)
+    with jax.enable_x64(True):
+        xs, us, centres = _quad2_cases(env, rng, 3000, w_scale=0.0)
+        centres = centres.at[:, 3:].set(jnp.asarray(rng.normal(scale=0.2, size=(3000, 3))))
+        d = rng.normal(size=(3000, 3))
+        d *= rng.uniform(0, 1, size=(3000, 1)) ** (1 / 3) / np.linalg.norm(d, axis=1,
+                                                                          keepdims=True)
+        true_ws = centres.at[:, 3:].add(radius * jnp.asarray(d))
+
+        def check(x, u, centre, w):
+            A, b = dro.robust_rows(env, x, centre, k, radius)
+            x_next = env.transition(x, u, w)
+            psi = env.sampled_barrier(x, centre, radius)
+            psi_next = env.sampled_barrier(x_next, centre, radius)
+            h_gain = env.barriers(x_next)[0] - (1 - env.dt) * env.barriers(x)[0]
+            return A[0] @ u + b[0], psi, h_gain, psi_next - (1 - env.dt) * psi
+
+        row, psi, h_gain, psi_gain = map(
+            np.asarray, jax.vmap(check)(xs, us, centres, true_ws))
+    held, inside = row >= 0, psi >= 0
+    assert held.sum() > 500 and inside.sum() > 500
+    assert psi_gain[held].min() >= -1e-9
+    assert h_gain[inside].min() >= -1e-9
+
+
+def test_quad2_sampled_rows_float32_match_float64():
+    """The hand-expanded row loses nothing to cancellation in float32."""
+    env = envs.make("quad2", cone_apex_depth=0.5)
+    rng = np.random.default_rng(5)
+    xs, _, ws = _quad2_cases(env, rng, 2000)
+    rows = jax.vmap(lambda x, w: cbf.constraint_rows(env, x, w, (1.0, 1.0)))
+    A32, b32 = rows(xs.astype(jnp.float32), ws.astype(jnp.float32))
+    with jax.enable_x64(True):
+        A64, b64 = rows(jnp.asarray(np.asarray(xs), jnp.float64),
+                        jnp.asarray(np.asarray(ws), jnp.float64))
+        A64, b64 = np.asarray(A64), np.asarray(b64)
+    scale = 1.0 + np.abs(b64)
+    assert np.max(np.abs(np.asarray(b32) - b64) / scale) < 1e-5
+    np.testing.assert_allclose(np.asarray(A32), A64, rtol=1e-5, atol=1e-5)

@@ -200,19 +200,35 @@ class ControlAffineEnv(Env, abc.ABC):
     def goal_distance(self, x: jax.Array) -> jax.Array:
         """Distance to the goal used for the success criterion (metres)."""
 
-    def discretisation_margin(self, x: jax.Array, omega: jax.Array, radius=0.0) -> jax.Array:
+    def discretisation_margin(
+        self, x: jax.Array, omega: jax.Array, radius=0.0, kappa=None
+    ) -> jax.Array:
         """Per-barrier amount (k,) subtracted from the rows' ``b``.
 
-        The rows are the continuous-time CBF condition, but the plant is
-        stepped with a zero-order hold over ``dt``: the step's higher-order
-        terms can cross ``h = 0`` while the row holds. An env that can bound
-        them returns the bound here, so that a satisfied row implies
-        ``h(x_{k+1}) >= (1 - k1 dt) h(x_k)`` whenever the rows' disturbance
-        is the true one; ``radius`` widens the bound to every disturbance
-        within that distance of ``omega`` (the robust shield). Default: 0.
+        The rows are the continuous-time CBF condition (or the env's
+        ``sampled_data_rows``), but the plant is stepped with a zero-order
+        hold over ``dt``: the step's higher-order terms can cross ``h = 0``
+        while the row holds. An env that can bound them returns the bound
+        here, so that a satisfied row implies ``h(x_{k+1}) >= (1 - k1 dt)
+        h(x_k)`` whenever the rows' disturbance is the true one; ``radius``
+        widens the bound to every disturbance within that distance of
+        ``omega`` (the robust shield); ``kappa`` is the rows' class-K gain
+        (None: the config's). Default: 0.
         """
-        del x, omega, radius
+        del x, omega, radius, kappa
         return jnp.zeros((self.num_barriers,), jnp.float32)
+
+    def sampled_data_rows(self, x: jax.Array, omega: jax.Array, kappa):
+        """Rows ``(A, b)`` written for the zero-order-hold step itself, or None.
+
+        None (the default) makes ``cbf.constraint_rows`` use the
+        continuous-time rows. An env returning rows here also defines the
+        matching ``discretisation_margin``; ``b`` must be the part of the
+        row that is exact in ``omega`` (the robust shield minimises it over
+        the ball), the margin the rest.
+        """
+        del x, omega, kappa
+        return None
 
     # ----- derived functional pieces ---------------------------------------
     @property
