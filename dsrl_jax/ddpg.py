@@ -50,14 +50,34 @@ class Actor(nn.Module):
         return jnp.clip(a, low, high)
 
 
+class _QNet(nn.Module):
+    hidden: Sequence[int]
+
+    @nn.compact
+    def __call__(self, z: jax.Array) -> jax.Array:
+        for width in self.hidden:
+            z = nn.relu(nn.Dense(width)(z))
+        return nn.Dense(1)(z)[..., 0]
+
+
 class Critic(nn.Module):
-    """Action-value Q(s, a): MLP on the concatenation [s, a], scalar output."""
+    """Action-value Q(s, a): MLP on the concatenation [s, a].
+
+    One head (DDPG) returns shape (...,); ``heads = 2`` (TD3's twin critics)
+    returns (..., 2) from two independent MLPs.
+    """
 
     hidden: Sequence[int]
+    heads: int = 1
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
         z = jnp.concatenate([obs, action], axis=-1)
+        if self.heads > 1:
+            return jnp.stack([_QNet(self.hidden, name=f"head_{i}")(z)
+                              for i in range(self.heads)], axis=-1)
+        # The single head keeps its layers at the top level, so DDPG runs
+        # saved before twin critics existed load and initialise identically.
         for width in self.hidden:
             z = nn.relu(nn.Dense(width)(z))
         return nn.Dense(1)(z)[..., 0]
@@ -88,6 +108,15 @@ class DDPGConfig:
             hold (0: constant rates). A small late rate keeps the final policy
             from drifting off a solution it has found.
         lr_final_scale: Final fraction of the learning rates, in (0, 1].
+        twin_critics: TD3's clipped double Q: two critics, the target takes
+            their minimum (against DDPG's overestimation), the actor
+            maximises the first.
+        target_noise_std: TD3's target policy smoothing: Gaussian noise (in
+            units of the action half-range) on the target action at s',
+            clipped to +-``target_noise_clip``, before its shield (0: off).
+        target_noise_clip: Clip of that noise, same units (> 0).
+        policy_delay: Update the actor and the targets every this many
+            critic updates (TD3 uses 2; 1 is DDPG).
     """
 
     actor_hidden: tuple[int, ...] = (64, 64)
@@ -105,6 +134,10 @@ class DDPGConfig:
     actor_grad_through_shield: bool = True
     lr_decay_updates: int = 0
     lr_final_scale: float = 0.1
+    twin_critics: bool = False
+    target_noise_std: float = 0.0
+    target_noise_clip: float = 0.5
+    policy_delay: int = 1
 
     def __post_init__(self):
         def bad(name, why):
@@ -144,6 +177,15 @@ class DDPGConfig:
             bad("lr_decay_updates", "must be an int >= 0")
         if not 0 < self.lr_final_scale <= 1:
             bad("lr_final_scale", "must lie in (0, 1]")
+        if not isinstance(self.twin_critics, bool):
+            bad("twin_critics", "must be True or False")
+        if not self.target_noise_std >= 0:
+            bad("target_noise_std", "must be >= 0")
+        if not self.target_noise_clip > 0:
+            bad("target_noise_clip", "must be > 0")
+        if (isinstance(self.policy_delay, bool) or not isinstance(self.policy_delay, int)
+                or self.policy_delay < 1):
+            bad("policy_delay", "must be an int >= 1")
 
 
 @struct.dataclass
@@ -184,7 +226,8 @@ def _static_bounds(low, high) -> tuple[tuple[float, ...], tuple[float, ...]]:
 
 
 def _nets(config: DDPGConfig, low, high) -> tuple[Actor, Critic]:
-    return Actor(config.actor_hidden, low, high), Critic(config.critic_hidden)
+    heads = 2 if config.twin_critics else 1
+    return Actor(config.actor_hidden, low, high), Critic(config.critic_hidden, heads)
 
 
 def ddpg_init(
@@ -300,9 +343,14 @@ def _rectify(shield_fn: ShieldFn | None, x: jax.Array, u: jax.Array) -> jax.Arra
 
 
 def critic_loss(
-    critic_params, state: DDPGState, batch: Transition, config: DDPGConfig, shield_fn=None
+    critic_params, state: DDPGState, batch: Transition, config: DDPGConfig, shield_fn=None,
+    key: jax.Array | None = None,
 ) -> tuple[jax.Array, tuple[jax.Array, jax.Array]]:
     """TD loss MSE(Q(s, a_R), y), y = r + gamma (1 - done) Q'(s', shield(x', mu'(s'))).
+
+    With ``twin_critics`` Q' is the minimum of the two target heads and the
+    loss sums both heads' errors; with ``target_noise_std`` the target
+    action is smoothed (TD3) before its shield, which needs ``key``.
 
     Args:
         critic_params: Critic parameters to evaluate (differentiated).
@@ -310,18 +358,31 @@ def critic_loss(
         batch: A `Transition` with leading batch axis B.
         config: Hyperparameters.
         shield_fn: Per-sample shield `(x, u) -> u_r`; None = identity.
+        key: PRNG key of the target smoothing noise (unused without it).
 
     Returns:
-        `(loss, (q, y))` with q, y of shape (B,).
+        `(loss, (q, y))` with q, y of shape (B,) (q: the first head).
     """
     actor, critic = _nets(config, state.action_low, state.action_high)
-    # The executed action at s' would be rectified too.
     next_u = actor.apply(state.target_actor_params, batch.next_obs)
+    if config.target_noise_std > 0:
+        if key is None:
+            raise ValueError("target_noise_std > 0 needs a PRNG key")
+        low = jnp.asarray(state.action_low, next_u.dtype)
+        high = jnp.asarray(state.action_high, next_u.dtype)
+        eps = config.target_noise_std * jax.random.normal(key, next_u.shape, next_u.dtype)
+        eps = jnp.clip(eps, -config.target_noise_clip, config.target_noise_clip)
+        next_u = jnp.clip(next_u + (high - low) / 2 * eps, low, high)
+    # The executed action at s' would be rectified too.
     next_u = _rectify(shield_fn, batch.next_x, next_u)
     next_q = critic.apply(state.target_critic_params, batch.next_obs, next_u)
+    if config.twin_critics:
+        next_q = jnp.min(next_q, axis=-1)
     y = jax.lax.stop_gradient(batch.reward + config.gamma * (1 - batch.done) * next_q)
     # The critic learns on the executed (rectified) action, not the proposal.
     q = critic.apply(critic_params, batch.obs, batch.action_rect)
+    if config.twin_critics:
+        return jnp.sum(jnp.mean((q - y[:, None]) ** 2, axis=0)), (q[:, 0], y)
     return jnp.mean((q - y) ** 2), (q, y)
 
 
@@ -344,7 +405,8 @@ def actor_loss(
     u = actor.apply(actor_params, batch.obs)
     if config.actor_grad_through_shield:
         u = _rectify(shield_fn, batch.x, u)
-    return -jnp.mean(critic.apply(state.critic_params, batch.obs, u))
+    q = critic.apply(state.critic_params, batch.obs, u)
+    return -jnp.mean(q[..., 0] if config.twin_critics else q)
 
 
 def ddpg_update(
@@ -359,8 +421,8 @@ def ddpg_update(
     Args:
         state: Learner state of one seed.
         batch: A `Transition` with leading batch axis B.
-        key: PRNG key; plain DDPG is deterministic, so it is unused and only
-            kept so stochastic variants keep the same signature.
+        key: PRNG key of TD3's target smoothing noise; plain DDPG is
+            deterministic and does not use it.
         config: Hyperparameters (static).
         shield_fn: `shield_fn(x (n,), u (m,)) -> u_r (m,)`, differentiable in
             u; vmapped over the batch. None means identity.
@@ -370,12 +432,11 @@ def ddpg_update(
         q_mean, target_mean, critic_grad_norm, actor_grad_norm, and `finite`
         (all losses and gradients finite).
     """
-    del key
     actor_opt = _optimizer(config.actor_lr, config)
     critic_opt = _optimizer(config.critic_lr, config)
 
     (c_loss, (q, y)), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
-        state.critic_params, state, batch, config, shield_fn
+        state.critic_params, state, batch, config, shield_fn, key
     )
     updates, critic_opt_state = critic_opt.update(c_grads, state.critic_opt_state)
     critic_params = optax.apply_updates(state.critic_params, updates)
@@ -386,12 +447,25 @@ def ddpg_update(
     )
     updates, actor_opt_state = actor_opt.update(a_grads, state.actor_opt_state)
     actor_params = optax.apply_updates(state.actor_params, updates)
+    target_actor = polyak(actor_params, state.target_actor_params, config.tau)
+    target_critic = polyak(critic_params, state.target_critic_params, config.tau)
+
+    if config.policy_delay > 1:
+        # TD3: the actor and both targets move on every policy_delay-th
+        # update only; computing and discarding keeps the step branch-free.
+        move = (state.step % config.policy_delay) == 0
+        keep = lambda new, old: jax.tree.map(  # noqa: E731
+            lambda a, b: jnp.where(move, a, b), new, old)
+        actor_params = keep(actor_params, state.actor_params)
+        actor_opt_state = keep(actor_opt_state, state.actor_opt_state)
+        target_actor = keep(target_actor, state.target_actor_params)
+        target_critic = keep(target_critic, state.target_critic_params)
 
     new_state = state.replace(
         actor_params=actor_params,
         critic_params=critic_params,
-        target_actor_params=polyak(actor_params, state.target_actor_params, config.tau),
-        target_critic_params=polyak(critic_params, state.target_critic_params, config.tau),
+        target_actor_params=target_actor,
+        target_critic_params=target_critic,
         actor_opt_state=actor_opt_state,
         critic_opt_state=critic_opt_state,
         step=state.step + 1,

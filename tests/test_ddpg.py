@@ -431,3 +431,68 @@ def test_linear_lr_decay_reaches_its_final_scale_and_holds():
         DDPGConfig(lr_final_scale=0.0)
     with pytest.raises(ValueError, match="lr_decay_updates"):
         DDPGConfig(lr_decay_updates=-1)
+
+
+# ---------------------------------------------------------------- TD3 options
+
+TD3 = dataclasses.replace(CFG, twin_critics=True, target_noise_std=0.2, target_noise_clip=0.3,
+                          policy_delay=2)
+
+
+def test_single_critic_parameters_unchanged_by_the_twin_option():
+    """Default DDPG keeps its parameter tree, so saved runs load and match."""
+    assert set(STATE.critic_params["params"]) == {"Dense_0", "Dense_1", "Dense_2"}
+    twin = _init_jit(KEY, TD3, O, LOW, HIGH)
+    assert set(twin.critic_params["params"]) == {"head_0", "head_1"}
+    q = Critic(TD3.critic_hidden, 2).apply(twin.critic_params, BATCH.obs, BATCH.action_rect)
+    assert q.shape == (B, 2) and not np.allclose(q[:, 0], q[:, 1])
+
+
+def test_twin_target_is_the_minimum_of_smoothed_target_heads():
+    state = _init_jit(KEY, TD3, O, LOW, HIGH)
+    key = jax.random.PRNGKey(5)
+    actor, critic = Actor(TD3.actor_hidden, LOW, HIGH), Critic(TD3.critic_hidden, 2)
+    low, high = jnp.asarray(LOW), jnp.asarray(HIGH)
+    eps = jnp.clip(0.2 * jax.random.normal(key, (B, M)), -0.3, 0.3)
+    u_next = jnp.clip(actor.apply(state.target_actor_params, BATCH.next_obs)
+                      + (high - low) / 2 * eps, low, high)
+    u_next = clip_shield(None, u_next)
+    q_next = critic.apply(state.target_critic_params, BATCH.next_obs, u_next).min(axis=-1)
+    y = BATCH.reward + TD3.gamma * (1 - BATCH.done) * q_next
+    q = critic.apply(state.critic_params, BATCH.obs, BATCH.action_rect)
+    loss, (q0, y_out) = critic_loss(state.critic_params, state, BATCH, TD3, clip_shield, key)
+    np.testing.assert_allclose(y_out, y, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(q0, q[:, 0], rtol=1e-6)
+    np.testing.assert_allclose(
+        loss, jnp.mean((q[:, 0] - y) ** 2) + jnp.mean((q[:, 1] - y) ** 2), rtol=1e-5)
+    # The noise is drawn from the key: another key, another target.
+    _, (_, y_other) = critic_loss(state.critic_params, state, BATCH, TD3, clip_shield,
+                                  jax.random.PRNGKey(6))
+    assert not np.allclose(y_other, y_out)
+    with pytest.raises(ValueError, match="needs a PRNG key"):
+        critic_loss(state.critic_params, state, BATCH, TD3, clip_shield)
+
+
+def test_policy_delay_moves_actor_and_targets_every_second_update():
+    state = _init_jit(KEY, TD3, O, LOW, HIGH)
+    s1, _ = _update_jit(state, BATCH, jax.random.PRNGKey(1), TD3, clip_shield)  # step 0
+    s2, _ = _update_jit(s1, BATCH, jax.random.PRNGKey(2), TD3, clip_shield)  # step 1
+    moved = lambda a, b: any(  # noqa: E731
+        not np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b),
+                                                 strict=True))
+    assert moved(s1.actor_params, state.actor_params)
+    assert moved(s1.target_critic_params, state.target_critic_params)
+    assert moved(s2.critic_params, s1.critic_params)  # the critic moves every update
+    assert not moved(s2.actor_params, s1.actor_params)
+    assert not moved(s2.target_actor_params, s1.target_actor_params)
+    assert not moved(s2.target_critic_params, s1.target_critic_params)
+    s3, _ = _update_jit(s2, BATCH, jax.random.PRNGKey(3), TD3, clip_shield)  # step 2
+    assert moved(s3.actor_params, s2.actor_params)
+
+
+@pytest.mark.parametrize("field,value", [("target_noise_std", -0.1), ("target_noise_clip", 0.0),
+                                         ("policy_delay", 0), ("policy_delay", 1.5),
+                                         ("twin_critics", 1)])
+def test_td3_options_validated(field, value):
+    with pytest.raises(ValueError, match=field):
+        dataclasses.replace(CFG, **{field: value})
