@@ -117,6 +117,8 @@ class DDPGConfig:
         target_noise_clip: Clip of that noise, same units (> 0).
         policy_delay: Update the actor and the targets every this many
             critic updates (TD3 uses 2; 1 is DDPG).
+        intervention_penalty: Weight of ``||(mu(s) - shield(mu(s))) / half||^2``
+            (the rectified action held fixed) in the actor's loss (0: off).
     """
 
     actor_hidden: tuple[int, ...] = (64, 64)
@@ -138,6 +140,7 @@ class DDPGConfig:
     target_noise_std: float = 0.0
     target_noise_clip: float = 0.5
     policy_delay: int = 1
+    intervention_penalty: float = 0.0
 
     def __post_init__(self):
         def bad(name, why):
@@ -181,6 +184,8 @@ class DDPGConfig:
             bad("twin_critics", "must be True or False")
         if not self.target_noise_std >= 0:
             bad("target_noise_std", "must be >= 0")
+        if not self.intervention_penalty >= 0:
+            bad("intervention_penalty", "must be >= 0")
         if not self.target_noise_clip > 0:
             bad("target_noise_clip", "must be > 0")
         if (isinstance(self.policy_delay, bool) or not isinstance(self.policy_delay, int)
@@ -402,11 +407,19 @@ def actor_loss(
         The scalar loss.
     """
     actor, critic = _nets(config, state.action_low, state.action_high)
-    u = actor.apply(actor_params, batch.obs)
-    if config.actor_grad_through_shield:
-        u = _rectify(shield_fn, batch.x, u)
+    proposal = actor.apply(actor_params, batch.obs)
+    u = _rectify(shield_fn, batch.x, proposal) if config.actor_grad_through_shield else proposal
     q = critic.apply(state.critic_params, batch.obs, u)
-    return -jnp.mean(q[..., 0] if config.twin_critics else q)
+    loss = -jnp.mean(q[..., 0] if config.twin_critics else q)
+    if config.intervention_penalty > 0:
+        # Where a row is active, dQ/du_RL vanishes along its normal, so
+        # nothing keeps the proposal from drifting into the blocked region
+        # and saturating there; pull it back towards what the shield runs.
+        rect = u if config.actor_grad_through_shield else _rectify(shield_fn, batch.x, proposal)
+        half = (jnp.asarray(state.action_high) - jnp.asarray(state.action_low)) / 2
+        gap = (proposal - jax.lax.stop_gradient(rect)) / half
+        loss = loss + config.intervention_penalty * jnp.mean(jnp.sum(gap**2, axis=-1))
+    return loss
 
 
 def ddpg_update(

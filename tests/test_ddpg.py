@@ -496,3 +496,22 @@ def test_policy_delay_moves_actor_and_targets_every_second_update():
 def test_td3_options_validated(field, value):
     with pytest.raises(ValueError, match=field):
         dataclasses.replace(CFG, **{field: value})
+
+
+def test_intervention_penalty_is_the_stated_term_and_pulls_the_proposal_back():
+    cfg = dataclasses.replace(CFG, intervention_penalty=0.5)
+    base = actor_loss(STATE.actor_params, STATE, BATCH, CFG, clip_shield)
+    loss = actor_loss(STATE.actor_params, STATE, BATCH, cfg, clip_shield)
+    u = Actor(CFG.actor_hidden, LOW, HIGH).apply(STATE.actor_params, BATCH.obs)
+    half = (jnp.asarray(HIGH) - jnp.asarray(LOW)) / 2
+    gap = (u - clip_shield(None, u)) / half
+    np.testing.assert_allclose(loss, base + 0.5 * jnp.mean(jnp.sum(gap**2, -1)), rtol=1e-5)
+    # Only the penalty has a gradient where the clip shield blocks every
+    # direction; a descent step on it moves the proposal towards the box.
+    blocked = dataclasses.replace(cfg, actor_grad_through_shield=True)
+    grad = jax.grad(actor_loss)(STATE.actor_params, STATE, BATCH, blocked, lambda x, v: 0 * v)
+    step = jax.tree.map(lambda p, g: p - 1e-2 * g, STATE.actor_params, grad)
+    after = Actor(CFG.actor_hidden, LOW, HIGH).apply(step, BATCH.obs)
+    assert float(jnp.sum(after**2)) < float(jnp.sum(u**2))
+    with pytest.raises(ValueError, match="intervention_penalty"):
+        dataclasses.replace(CFG, intervention_penalty=-1.0)
