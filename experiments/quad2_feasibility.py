@@ -38,8 +38,10 @@ def pd_policy(target, kp, kd, gravity):
     return policy
 
 
-def stress(gains, episodes: int, apex_depth: float, seed: int = 0) -> dict:
-    env = envs.make("quad2", cone_apex_depth=apex_depth, kappa=gains)
+def stress(gains, episodes: int, apex_depth: float, lookahead: float = 0.0,
+           seed: int = 0) -> dict:
+    env = envs.make("quad2", cone_apex_depth=apex_depth, kappa=gains,
+                    lateral_lookahead=lookahead)
     params = shield_lib.ShieldParams(mode="nominal", kappa=gains, radius=0.0)
     keys = jax.random.split(jax.random.PRNGKey(seed), 4)
     targets = jax.random.uniform(keys[0], (episodes, 3), minval=jnp.array([-3.0, -3.0, -0.5]),
@@ -69,6 +71,7 @@ def stress(gains, episodes: int, apex_depth: float, seed: int = 0) -> dict:
                  if where else [])
     return {
         "kappa": list(gains),
+        "lateral_lookahead": lookahead,
         "episodes": episodes,
         "infeasible_episodes": float(infeasible.any(axis=1).mean()),
         "violating_episodes": float((h_min < 0).mean()),
@@ -86,15 +89,18 @@ def main(argv=None) -> None:
                         help="class-K gain pairs k1,k2")
     parser.add_argument("--episodes", type=int, default=512)
     parser.add_argument("--apex-depth", type=float, default=0.5)
+    parser.add_argument("--lookaheads", nargs="+", type=float, default=[0.0, 0.5, 1.0],
+                        help="Quad2Config.lateral_lookahead values (seconds)")
     args = parser.parse_args(argv)
     results = []
-    print(f"{'k1':>5} {'k2':>5} {'infeasible':>11} {'crossing':>9} {'worst h':>8}")
-    for text in args.gains:
-        k1, k2 = (float(v) for v in text.split(","))
-        out = stress((k1, k2), args.episodes, args.apex_depth)
-        results.append(out)
-        print(f"{k1:5.2f} {k2:5.2f} {out['infeasible_episodes']:11.3f} "
-              f"{out['violating_episodes']:9.3f} {out['worst_h']:8.3f}")
+    print(f"{'k1':>5} {'k2':>5} {'L':>5} {'infeasible':>11} {'crossing':>9} {'worst h':>8}")
+    for lookahead in args.lookaheads:
+        for text in args.gains:
+            k1, k2 = (float(v) for v in text.split(","))
+            out = stress((k1, k2), args.episodes, args.apex_depth, lookahead)
+            results.append(out)
+            print(f"{k1:5.2f} {k2:5.2f} {lookahead:5.2f} {out['infeasible_episodes']:11.3f} "
+                  f"{out['violating_episodes']:9.3f} {out['worst_h']:8.3f}", flush=True)
     payload = {"apex_depth": args.apex_depth, "results": results}
     write_json(RESULTS / "quad2_feasibility.json", payload)
     write_json(COMMITTED / "quad2_feasibility.json", payload)

@@ -216,8 +216,9 @@ def _quad2_cases(env, rng, count, w_scale=0.1):
     return jnp.asarray(np.c_[r, v]), jnp.asarray(u), jnp.asarray(w)
 
 
-@pytest.mark.parametrize("sampled", [True, False], ids=["sampled-data", "continuous"])
-def test_quad2_rows_keep_the_sampled_plant_safe(sampled):
+@pytest.mark.parametrize("sampled,lookahead", [(True, 0.0), (True, 0.6), (False, 0.0)],
+                         ids=["sampled-data", "sampled-data-lookahead", "continuous"])
+def test_quad2_rows_keep_the_sampled_plant_safe(sampled, lookahead):
     """The two implications that make quad2's row a discrete-time HOCBF.
 
     (1) psi~(x) >= 0 implies h(x+) >= (1 - k1 dt) h(x) for every box action;
@@ -226,7 +227,7 @@ def test_quad2_rows_keep_the_sampled_plant_safe(sampled):
     components. The paper's continuous-time row does not give (2).
     """
     env = envs.make("quad2", discrete_time_margin=sampled, cone_apex_depth=0.5,
-                    kappa=(1.5, 2.0))
+                    kappa=(1.5, 2.0), lateral_lookahead=lookahead)
     k1, k2 = 1.5, 2.0
     rng = np.random.default_rng(7)
     with jax.enable_x64(True):
@@ -260,7 +261,7 @@ def test_quad2_robust_rows_hold_for_every_force_in_the_ball():
     every true force within the radius (forces only: quad2's ambiguity set)."""
     from dsrl_jax import dro
 
-    env = envs.make("quad2", cone_apex_depth=0.5)
+    env = envs.make("quad2", cone_apex_depth=0.5, lateral_lookahead=0.5)
     k, radius = (1.0, 1.0), 0.4
     rng = np.random.default_rng(11)
     with jax.enable_x64(True):

@@ -186,6 +186,10 @@ class Quad2Config(QuadConfig):
 
     Attributes:
         velocity_weight: weight of ``-||r'||^2`` (learning to touch down slowly).
+        lateral_lookahead: seconds L of lateral coasting the sampled-data
+            barrier looks ahead: ``psi~`` loses ``L cot^2(delta) ||v_xy||^2``,
+            so fast lateral motion needs room to brake and the row may
+            brake laterally (0: one step only; see docs/method.md).
 
     The inherited ``discrete_time_margin`` switches between the HOCBF row
     written for the zero-order-hold step (True, ``Quad2.sampled_data_rows``:
@@ -201,8 +205,15 @@ class Quad2Config(QuadConfig):
     ambiguity_dims: tuple[int, ...] | None = (3, 4, 5)  # forces only; r' = v is exact
     kappa: float | tuple[float, float] = (1.0, 1.0)
     velocity_weight: float = 0.05
+    lateral_lookahead: float = 0.0
     state_size: int = dataclasses.field(default=6, init=False, repr=False)
     action_size: int = dataclasses.field(default=3, init=False, repr=False)
+
+
+    def __post_init__(self):
+        super().__post_init__()
+        if not self.lateral_lookahead >= 0:
+            raise ValueError(f"lateral_lookahead must be >= 0, got {self.lateral_lookahead}")
 
 
 class Quad2(_QuadBase):
@@ -266,9 +277,14 @@ class Quad2(_QuadBase):
         # hand: forming h(r + 2 dt d) - 2 h(r + dt d) + h(r) in float32 and
         # dividing by dt^2 would lose about eps |h| / dt^2 to cancellation.
         coeff = m_gs @ ((2.0 + k1 * tau) * r + (5.0 + k1 * tau) * tau * d)
+        # The lookahead term -L cot^2 ||d_xy||^2 of psi~: its change over the
+        # step is linear in a (lateral braking) up to L cot^2 dt ||a_xy||^2.
+        braking = c.lateral_lookahead / math.tan(c.cone_half_angle) ** 2
+        d_xy = d.at[2].set(0.0)
+        coeff = coeff - 2.0 * braking * d_xy
         accel_offset = omega[3:6] + self._gravity(x.dtype)  # a = u + offset
         b = (k1 * k2 * h + 2.0 * (k1 + k2) * r_m_d + (2.0 + (k1 + k2) * tau) * d_m_d
-             + coeff @ accel_offset)
+             - k2 * braking * (d_xy @ d_xy) + coeff @ accel_offset)
         return coeff[None, :], b[None]
 
     def discretisation_margin(self, x, omega, radius=0.0, kappa=None):
@@ -295,7 +311,8 @@ class Quad2(_QuadBase):
                            * distance_term(m_gs @ p1, 1.0))
                   + tau**2 * (2.0 + k1 * tau / 4.0) * cot2 * lateral
                   + 1.5 * tau**2 * m_norm * accel**2
-                  + k2 * corner)
+                  + k2 * corner
+                  + c.lateral_lookahead * cot2 * tau * lateral)
         return margin[None]
 
     def sampled_barrier(self, x, omega, radius=0.0, kappa=None):
@@ -308,4 +325,5 @@ class Quad2(_QuadBase):
         cot2 = 1.0 / math.tan(c.cone_half_angle) ** 2
         psi = k1 * (r @ m_gs @ r) + 2.0 * (r @ m_gs @ d) + tau * (d @ m_gs @ d)
         return (psi - tau * accel * distance_term(m_gs @ (r + tau * d), 1.0)
-                - tau**3 * cot2 * lateral / 4.0)
+                - tau**3 * cot2 * lateral / 4.0
+                - c.lateral_lookahead * cot2 * (d[0] ** 2 + d[1] ** 2))
