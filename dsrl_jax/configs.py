@@ -211,12 +211,20 @@ _DEFAULTS: dict[str, dict[str, Any]] = {
         "ddpg": {"noise_std": 0.2, "grad_clip_norm": 10.0, "actor_lr": 3e-4,
                  "critic_hidden": (128, 128)},
     },
-    # Not yet reliable (1 of 3 seeds learns; see the report in the slow tests).
+    # The sampled-data shield with its 0.5 s lateral lookahead (the env's
+    # default) and the apex 0.5 m below the landing site (as for quad: at the
+    # apex the rows lose their authority). Without the lookahead, intermediate
+    # policies flew into states where no box action keeps the row (QP
+    # infeasible, h < 0 in up to 16 of 400 training episodes per seed) and
+    # seeds diverged; with it no training episode of 3 seeds had an infeasible
+    # QP. gamma 0.98, actor lr 1e-4 and a 256x256 critic as for dubins2; 600
+    # episodes (3 seeds: final-window success 1.0 / 1.0 / 0.98; at 400
+    # episodes 0.90 / 0.97 / 0.53).
     "quad2": {
-        "episodes": 120,
-        "env": {"distance_power": 1.0},
-        "ddpg": {"noise_std": 0.2, "grad_clip_norm": 10.0, "actor_lr": 3e-4,
-                 "critic_hidden": (128, 128)},
+        "episodes": 600,
+        "env": {"distance_power": 1.0, "cone_apex_depth": 0.5},
+        "ddpg": {"noise_std": 0.2, "grad_clip_norm": 10.0, "actor_lr": 1e-4, "gamma": 0.98,
+                 "critic_hidden": (256, 256)},
     },
 }
 

@@ -299,6 +299,9 @@ def test_quad2_sampled_rows_float32_match_float64():
         A64, b64 = rows(jnp.asarray(np.asarray(xs), jnp.float64),
                         jnp.asarray(np.asarray(ws), jnp.float64))
         A64, b64 = np.asarray(A64), np.asarray(b64)
-    scale = 1.0 + np.abs(b64)
-    assert np.max(np.abs(np.asarray(b32) - b64) / scale) < 1e-5
+    # b cancels against A u (gravity enters both), so the row's own float32
+    # scale is |b| + |A| |u|; the hand expansion stays within a few eps of it.
+    u_size = float(np.linalg.norm(env.config.action_high))
+    scale = 1.0 + np.abs(b64) + np.linalg.norm(A64, axis=-1) * u_size
+    assert np.max(np.abs(np.asarray(b32) - b64) / scale) < 2e-6
     np.testing.assert_allclose(np.asarray(A32), A64, rtol=1e-5, atol=1e-5)

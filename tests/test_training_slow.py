@@ -8,15 +8,9 @@ final-window figures of ``summary.json``: evaluation success on every seed
 in evaluation or training, and a return far above that of a uniformly random (shielded)
 policy measured here. Run with ``pytest -m slow``; CI runs them.
 
-Envs whose default does not meet the target yet are skipped, with the
-measured figures in the reason (see issue 4's notes):
-
-- quad2: 1 of 3 seeds learns (success 1.0 / 0 / 0), evaluation violations up to
-  33%. Eight variants (dt 0.1, horizons 100-150, apex 0.5-1 m below the goal,
-  gamma 0.98, actor lr 1e-4, critic 256, lr decay, velocity weight 0.01) got
-  at most one seed to 90% success (best: 1.0 / 0.65 / 0), and the HOCBF rows
-  let h reach -0.01 to -0.25 with every QP feasible: the continuous-time
-  degree-2 condition needs a discrete-time margin, as the first-order quad got.
+quad2 met the target once its shield was written for the sampled plant
+with a lateral lookahead (docs/method.md): final-window success 1.0 / 1.0 /
+0.98, no infeasible QP and no violation in any training episode.
 """
 
 import jax
@@ -86,6 +80,5 @@ def test_quad_default_learns_safely(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.skip(reason="known shortfall (issue 4): quad2 default learns on 1 of 3 seeds")
 def test_quad2_default_learns_safely(tmp_path):
     check_learns("quad2", tmp_path)

@@ -205,7 +205,7 @@ class Quad2Config(QuadConfig):
     ambiguity_dims: tuple[int, ...] | None = (3, 4, 5)  # forces only; r' = v is exact
     kappa: float | tuple[float, float] = (1.0, 1.0)
     velocity_weight: float = 0.05
-    lateral_lookahead: float = 0.0
+    lateral_lookahead: float = 0.5
     state_size: int = dataclasses.field(default=6, init=False, repr=False)
     action_size: int = dataclasses.field(default=3, init=False, repr=False)
 
