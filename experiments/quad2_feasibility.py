@@ -89,7 +89,7 @@ def main(argv=None) -> None:
                         help="class-K gain pairs k1,k2")
     parser.add_argument("--episodes", type=int, default=512)
     parser.add_argument("--apex-depth", type=float, default=0.5)
-    parser.add_argument("--lookaheads", nargs="+", type=float, default=[0.0, 0.5, 1.0],
+    parser.add_argument("--lookaheads", nargs="+", type=float, default=[0.0, 0.5],
                         help="Quad2Config.lateral_lookahead values (seconds)")
     args = parser.parse_args(argv)
     results = []
