@@ -8,9 +8,8 @@ from pathlib import Path
 from dsrl_jax import compare, configs
 
 RESULTS = Path("results")
-# The paper's three systems. quad2 (the double-integrator quad, beyond the paper)
-# does not train reliably yet (docs/method.md, "Status"); `make compare ENV=quad2`.
-ENVS = ("dubins1", "dubins2", "quad")
+# The paper's three systems and quad2, the double-integrator quad (beyond the paper).
+ENVS = ("dubins1", "dubins2", "quad", "quad2")
 SEEDS = 5
 JOBS = 2  # shield modes trained at once (dsrl_jax.compare.compare)
 

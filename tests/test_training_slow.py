@@ -10,7 +10,9 @@ policy measured here. Run with ``pytest -m slow``; CI runs them.
 
 quad2 met the target once its shield was written for the sampled plant
 with a lateral lookahead (docs/method.md): final-window success 1.0 / 1.0 /
-0.98, no infeasible QP and no violation in any training episode.
+0.98 on seeds 0-2, no infeasible QP and no violation in any training episode.
+Seeds 3 and 4 of the 5-seed comparison do not learn to land (no violation
+either), so the learning itself is not yet reliable beyond these seeds.
 """
 
 import jax
