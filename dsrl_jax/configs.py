@@ -215,9 +215,9 @@ _DEFAULTS: dict[str, dict[str, Any]] = {
     # default) and the apex 0.5 m below the landing site (as for quad: at the
     # apex the rows lose their authority). Without the lookahead, intermediate
     # policies flew into states where no box action keeps the row (QP
-    # infeasible, h < 0 in up to 16 of 400 training episodes per seed) and
-    # seeds diverged; with it no training episode of 3 seeds had an infeasible
-    # QP. gamma 0.98, actor lr 1e-4 and a 256x256 critic as for dubins2; 600
+    # infeasible, h < 0 in up to 16 of 400 training episodes per seed; runs not
+    # committed) and seeds diverged; with it no training episode of 3 seeds had
+    # an infeasible QP. gamma 0.98, actor lr 1e-4 and a 256x256 critic as for dubins2; 600
     # episodes (3 seeds: final-window success 1.0 / 1.0 / 0.98; at 400
     # episodes 0.90 / 0.97 / 0.53).
     "quad2": {

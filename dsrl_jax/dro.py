@@ -93,8 +93,10 @@ def robust_rows(env, x, center, kappa, radius, inner_steps: int = 8):
     ``inner_steps`` projected (normalised) gradient-descent steps on each
     ``b_j`` from the first-order worst point, which is exact for the affine
     part and a local minimiser otherwise. ``A`` does not depend on w for the
-    shipped envs (g acts only on states h does not depend on); for general
-    envs the rows use ``A`` at the per-row worst w.
+    shipped envs with their default ambiguity sets (quad2's sampled-data ``A``
+    depends on the position-rate components w_p, outside its default set);
+    otherwise the rows use ``A`` at the per-row worst w, and the env's margin
+    is taken at the centre's position rate, which is then not a proven bound.
     """
     degrees = tuple(env.relative_degrees)
     # The env's discretisation margin is not affine in w; it is taken at its

@@ -267,9 +267,17 @@ def test_quad2_robust_rows_hold_for_every_force_in_the_ball():
     with jax.enable_x64(True):
         xs, us, centres = _quad2_cases(env, rng, 3000, w_scale=0.0)
         centres = centres.at[:, 3:].set(jnp.asarray(rng.normal(scale=0.2, size=(3000, 3))))
+        # Half the true forces uniform in the ball, half at the row's own worst
+        # point (-radius along its a-coefficient), with box-corner actions.
         d = rng.normal(size=(3000, 3))
         d *= rng.uniform(0, 1, size=(3000, 1)) ** (1 / 3) / np.linalg.norm(d, axis=1,
                                                                           keepdims=True)
+        A0 = jax.vmap(lambda x, c: dro.robust_rows(env, x, c, k, radius)[0][0])(xs, centres)
+        worst = -np.asarray(A0) / np.linalg.norm(np.asarray(A0), axis=1, keepdims=True)
+        d[1500:] = worst[1500:]
+        lo, hi = np.asarray(env.config.action_low), np.asarray(env.config.action_high)
+        corners = np.where(rng.uniform(size=(1500, 3)) < 0.5, lo, hi)
+        us = us.at[1500:].set(jnp.asarray(corners))
         true_ws = centres.at[:, 3:].add(radius * jnp.asarray(d))
 
         def check(x, u, centre, w):

@@ -187,7 +187,8 @@ class Quad2Config(QuadConfig):
     Attributes:
         velocity_weight: weight of ``-||r'||^2`` (learning to touch down slowly).
         lateral_lookahead: seconds L of lateral coasting the sampled-data
-            barrier looks ahead: ``psi~`` loses ``L cot^2(delta) ||v_xy||^2``,
+            barrier looks ahead: ``psi~`` loses ``L cot^2(delta) ||d_xy||^2``
+            (d = v + w_p, the position rate),
             so fast lateral motion needs room to brake and the row may
             brake laterally (0: one step only; see docs/method.md).
 
