@@ -133,6 +133,11 @@ class _QuadBase(ControlAffineEnv):
     def goal_distance(self, x):
         return jnp.linalg.norm(x[:3] - jnp.asarray(self.config.goal, x.dtype))
 
+    @property
+    def _cot2(self) -> float:
+        """cot^2(delta): the cone's lateral weight in M_gs, which the bounds reuse."""
+        return 1.0 / math.tan(self.config.cone_half_angle) ** 2
+
     def _gravity(self, dtype) -> jax.Array:
         return jnp.array([0.0, 0.0, -self.config.gravity], dtype)
 
@@ -176,7 +181,7 @@ class Quad(_QuadBase):
         lo = jnp.asarray(c.action_low[:2], omega.dtype) + omega[:2]
         hi = jnp.asarray(c.action_high[:2], omega.dtype) + omega[:2]
         reach = jnp.maximum(jnp.abs(lo), jnp.abs(hi)) + radius
-        cot2 = 1.0 / math.tan(c.cone_half_angle) ** 2
+        cot2 = self._cot2
         return (c.dt * cot2 * jnp.sum(reach**2))[None]
 
 
@@ -280,7 +285,7 @@ class Quad2(_QuadBase):
         coeff = m_gs @ ((2.0 + k1 * tau) * r + (5.0 + k1 * tau) * tau * d)
         # The lookahead term -L cot^2 ||d_xy||^2 of psi~: its change over the
         # step is linear in a (lateral braking) up to L cot^2 dt ||a_xy||^2.
-        braking = c.lateral_lookahead / math.tan(c.cone_half_angle) ** 2
+        braking = c.lateral_lookahead * self._cot2
         d_xy = d.at[2].set(0.0)
         coeff = coeff - 2.0 * braking * d_xy
         accel_offset = omega[3:6] + self._gravity(x.dtype)  # a = u + offset
@@ -304,7 +309,7 @@ class Quad2(_QuadBase):
         tau = c.dt
         r, d, m_gs = self._sampled_terms(x, omega)
         accel, lateral = self._accel_reach(omega, radius)
-        cot2 = 1.0 / math.tan(c.cone_half_angle) ** 2
+        cot2 = self._cot2
         m_norm = max(cot2, 1.0)
         p1, p2 = r + tau * d, r + 2.0 * tau * d
         corner = tau**3 * cot2 * lateral / 4.0
@@ -323,7 +328,7 @@ class Quad2(_QuadBase):
         tau = c.dt
         r, d, m_gs = self._sampled_terms(x, omega)
         accel, lateral = self._accel_reach(omega, radius)
-        cot2 = 1.0 / math.tan(c.cone_half_angle) ** 2
+        cot2 = self._cot2
         psi = k1 * (r @ m_gs @ r) + 2.0 * (r @ m_gs @ d) + tau * (d @ m_gs @ d)
         return (psi - tau * accel * distance_term(m_gs @ (r + tau * d), 1.0)
                 - tau**3 * cot2 * lateral / 4.0
