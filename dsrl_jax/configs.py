@@ -139,8 +139,10 @@ class Config:
 
 
 # Env fields added after run folders were first written, with the value that
-# the older runs effectively used.
-LEGACY_ENV_FIELDS: dict[str, Any] = {"ambiguity_dims": None}
+# the older runs effectively used: the whole ball, the continuous-time rows
+# (dubins2 before its sampled-data rows), no lateral lookahead (quad2).
+LEGACY_ENV_FIELDS: dict[str, Any] = {"ambiguity_dims": None, "discrete_time_margin": False,
+                                     "lateral_lookahead": 0.0}
 
 
 def _tupled(value):

@@ -235,7 +235,8 @@ def _truncate_metrics(run_dir: Path, episodes_done: int) -> None:
 
 def summarise(run_dir, config: Config, seeds: int, compile_seconds: float,
               train_seconds: float) -> dict:
-    """Final-window figures over the last 10% of episodes (at least 5)."""
+    """Final-window figures over the last 10% of episodes (at least 5), and
+    the whole run's violations (``whole_run``)."""
     rows = read_metrics(run_dir)
     last = max(r["episode"] for r in rows)
     window = max(5, config.episodes // 10)
@@ -252,6 +253,19 @@ def summarise(run_dir, config: Config, seeds: int, compile_seconds: float,
         vals = per_seed(col)
         out[name] = {"mean": float(np.mean(vals)), "std": float(np.std(vals)), "per_seed": vals}
     out["train_violation_steps_total"] = float(sum(r["violations"] for r in rows))
+    # Whole-run safety, not only the final window: early policies press
+    # hardest against the barrier.
+    out["whole_run"] = {
+        "train_violating_episodes": [
+            int(sum(r["violations"] > 0 for r in rows if r["seed"] == s)) for s in range(seeds)],
+        "eval_violating_episodes": [
+            int(sum(r["eval_violation_rate"] > 0 for r in rows if r["seed"] == s))
+            for s in range(seeds)],
+        "train_min_h": [float(min(r["min_h"] for r in rows if r["seed"] == s))
+                        for s in range(seeds)],
+        "eval_min_h": [float(min(r["eval_min_h"] for r in rows if r["seed"] == s))
+                       for s in range(seeds)],
+    }
     out["steps_per_s"] = float(rows[-1]["steps_per_s"])
     out["compile_seconds"] = compile_seconds
     out["train_seconds"] = train_seconds

@@ -313,3 +313,112 @@ def test_quad2_sampled_rows_float32_match_float64():
     scale = 1.0 + np.abs(b64) + np.linalg.norm(A64, axis=-1) * u_size
     assert np.max(np.abs(np.asarray(b32) - b64) / scale) < 2e-6
     np.testing.assert_allclose(np.asarray(A32), A64, rtol=1e-5, atol=1e-5)
+
+
+TWO_DISCS = ((1.5, 1.5, 0.5), (2.4, 0.9, 0.3))
+
+
+def _dubins2_cases(env, rng, count, w_scale=0.1):
+    """Second-order car states near either disc, turning, with box actions."""
+    discs = np.asarray(env.config.obstacles)
+    which = discs[rng.integers(len(discs), size=count)]
+    angle = rng.uniform(0, 2 * np.pi, count)
+    dist = which[:, 2] + rng.exponential(0.3, count)
+    p = which[:, :2] + dist[:, None] * np.c_[np.cos(angle), np.sin(angle)]
+    theta = rng.uniform(-np.pi, np.pi, count)
+    v = rng.normal(scale=1.0, size=(count, 2))
+    turn = rng.normal(scale=1.5, size=count)
+    lo, hi = np.asarray(env.config.action_low), np.asarray(env.config.action_high)
+    u = rng.uniform(lo, hi, size=(count, 3))
+    w = rng.normal(scale=w_scale, size=(count, 6))
+    return jnp.asarray(np.c_[p, theta, v, turn]), jnp.asarray(u), jnp.asarray(w)
+
+
+@pytest.mark.parametrize("sampled", [True, False], ids=["sampled-data", "continuous"])
+def test_dubins2_rows_keep_the_sampled_plant_safe(sampled):
+    """dubins2's rows as a discrete-time HOCBF, per disc, on the RK4 step:
+    (1) psi~(x) >= 0 implies h(x+) >= (1 - k1 dt) h(x) for every box action,
+    (2) a satisfied row implies psi~(x+) >= (1 - k2 dt) psi~(x), with the car
+    turning during the step and w on all six components. The paper's
+    continuous-time rows do not give (2)."""
+    env = envs.make("dubins2", discrete_time_margin=sampled, kappa=(1.5, 2.0),
+                    obstacles=TWO_DISCS)
+    k1, k2 = 1.5, 2.0
+    rng = np.random.default_rng(7)
+    with jax.enable_x64(True):
+        xs, us, ws = _dubins2_cases(env, rng, 8000)
+
+        def check(x, u, w):
+            A, b = cbf.constraint_rows(env, x, w, (k1, k2))
+            x_next = env.transition(x, u, w)
+            h, h_next = env.barriers(x), env.barriers(x_next)
+            psi, psi_next = env.sampled_barrier(x, w), env.sampled_barrier(x_next, w)
+            return A @ u + b, psi, h_next - (1 - k1 * env.dt) * h, psi_next - (
+                1 - k2 * env.dt) * psi
+
+        row, psi, h_gain, psi_gain = map(np.asarray, jax.vmap(check)(xs, us, ws))
+    inside, held = psi >= 0, row >= 0
+    assert inside[:, 1].sum() > 1000 and held[:, 1].sum() > 1000  # the second disc too
+    assert h_gain[inside].min() >= -1e-9
+    if sampled:
+        assert psi_gain[held].min() >= -1e-9
+        gap = psi_gain[held] - env.dt * row[held]
+        assert gap.min() >= -1e-9 and np.median(gap) < 0.01
+    else:
+        assert psi_gain[held].min() < -1e-3
+
+
+def test_dubins2_robust_rows_hold_for_every_force_in_the_ball():
+    """The robust row keeps psi~ (built for the ball) decreasing at most
+    geometrically for every true force within the radius, including the
+    row's own worst force with box-corner actions."""
+    from dsrl_jax import dro
+
+    env = envs.make("dubins2")
+    k, radius = (1.0, 1.0), 0.5
+    rng = np.random.default_rng(11)
+    with jax.enable_x64(True):
+        xs, us, centres = _dubins2_cases(env, rng, 4000, w_scale=0.0)
+        centres = centres.at[:, 3:].set(jnp.asarray(rng.normal(scale=0.2, size=(4000, 3))))
+        d = rng.normal(size=(4000, 3))
+        d *= rng.uniform(0, 1, size=(4000, 1)) ** (1 / 3) / np.linalg.norm(d, axis=1,
+                                                                          keepdims=True)
+        # The row's worst force is -radius along its w_v coefficient (b is affine in w_v).
+        grad_b = jax.vmap(jax.grad(
+            lambda w, x: cbf.unmargined_rows(env, x, w, k)[1][0]))(centres, xs)
+        worst = -np.asarray(grad_b)[:, 3:]
+        worst /= np.maximum(np.linalg.norm(worst, axis=1, keepdims=True), 1e-12)
+        d[2000:] = worst[2000:]
+        lo, hi = np.asarray(env.config.action_low), np.asarray(env.config.action_high)
+        us = us.at[2000:].set(jnp.asarray(np.where(rng.uniform(size=(2000, 3)) < 0.5, lo, hi)))
+        true_ws = centres.at[:, 3:].add(radius * jnp.asarray(d))
+
+        def check(x, u, centre, w):
+            A, b = dro.robust_rows(env, x, centre, k, radius)
+            x_next = env.transition(x, u, w)
+            psi = env.sampled_barrier(x, centre, radius)
+            psi_next = env.sampled_barrier(x_next, centre, radius)
+            h_gain = env.barriers(x_next) - (1 - env.dt) * env.barriers(x)
+            return A[0] @ u + b[0], psi[0], h_gain[0], psi_next[0] - (1 - env.dt) * psi[0]
+
+        row, psi, h_gain, psi_gain = map(
+            np.asarray, jax.vmap(check)(xs, us, centres, true_ws))
+    held, inside = row >= 0, psi >= 0
+    assert held.sum() > 500 and inside.sum() > 500
+    assert psi_gain[held].min() >= -1e-9
+    assert h_gain[inside].min() >= -1e-9
+
+
+def test_dubins2_sampled_rows_float32_match_float64():
+    env = envs.make("dubins2", obstacles=TWO_DISCS)
+    rng = np.random.default_rng(5)
+    xs, _, ws = _dubins2_cases(env, rng, 2000)
+    rows = jax.vmap(lambda x, w: cbf.constraint_rows(env, x, w, (1.0, 1.0)))
+    A32, b32 = rows(xs.astype(jnp.float32), ws.astype(jnp.float32))
+    with jax.enable_x64(True):
+        A64, b64 = rows(jnp.asarray(np.asarray(xs), jnp.float64),
+                        jnp.asarray(np.asarray(ws), jnp.float64))
+        A64, b64 = np.asarray(A64), np.asarray(b64)
+    scale = 1.0 + np.abs(b64) + np.linalg.norm(A64, axis=-1) * np.sqrt(3.0)
+    assert np.max(np.abs(np.asarray(b32) - b64) / scale) < 2e-6
+    np.testing.assert_allclose(np.asarray(A32), A64, rtol=1e-5, atol=1e-5)

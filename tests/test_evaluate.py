@@ -134,6 +134,12 @@ def test_saved_configs_match_only_when_nothing_but_legacy_fields_is_missing():
     old2 = {**d2, "env_config": {k: v for k, v in d2["env_config"].items()
                                  if k != "ambiguity_dims"}}
     assert compare.saved_form(old2) != d2  # dubins2 now restricts the ball: stale
+    # Runs from before dubins2's sampled-data rows load with the continuous rows
+    # they trained with, and are stale.
+    old_rows = {**d2, "env_config": {k: v for k, v in d2["env_config"].items()
+                                     if k != "discrete_time_margin"}}
+    assert configs.Config.from_dict(old_rows).env_config.discrete_time_margin is False
+    assert compare.saved_form(old_rows) != d2
     no_gamma = {**d1, "ddpg": {k: v for k, v in d1["ddpg"].items() if k != "gamma"}}
     assert compare.saved_form(no_gamma) is None
     assert compare.saved_form({k: v for k, v in d1.items() if k != "omega_lr"}) is None

@@ -80,3 +80,18 @@ def test_quad2_lookahead_removes_the_input_limit_infeasibility():
     assert plain["infeasible_episodes"] > 0.2 and plain["violating_episodes"] > 0.1
     assert ahead["infeasible_episodes"] == 0.0 and ahead["violating_episodes"] == 0.0
     assert ahead["worst_h"] > 0
+
+
+def test_nominal_stress_dubins2_sampled_rows_stop_the_crossings():
+    """The claim behind dubins2's sampled-data rows: aggressive PD controllers
+    cross h = 0 through the paper's continuous rows even when the rows'
+    disturbance is the true one; through the sampled-data rows none does, with
+    or without the prior's spread."""
+    from experiments.nominal_stress import stress
+
+    continuous = stress("dubins2", episodes=256, discrete_time_margin=False)
+    sampled = stress("dubins2", episodes=256)
+    assert continuous["no_mismatch"]["crossing_episodes"] > 0
+    assert continuous["no_mismatch"]["infeasible_episodes"] == 0
+    for case in ("no_mismatch", "prior_draws"):
+        assert sampled[case]["crossing_episodes"] == 0 and sampled[case]["worst_h"] > 0

@@ -218,3 +218,33 @@ def test_cli_overrides_accumulate(argv):
     args = cli.parser().parse_args(["train", "--env", "quad", *argv])
     config = cli.build_config(args.env, args.shield, args.episodes, args.set)
     assert (config.episodes, config.env_config.dt, config.ddpg.gamma) == (7, 0.1, 0.9)
+
+
+def test_summary_counts_violations_over_the_whole_run(tmp_path):
+    """The final window hides early violations; ``whole_run`` must not."""
+    cfg = tiny(episodes=20)
+    n = cfg.make_env().state_size
+    cols = ["episode", "seed", "return", "min_h", "violations", "eval_return", "eval_min_h",
+            "eval_violation_rate", "eval_success_rate", "steps_per_s"] + \
+        [f"omega_{i}" for i in range(n)]
+    lines = [",".join(cols)]
+    for episode in range(20):
+        for seed in range(2):
+            early_violation = seed == 1 and episode in (2, 5)
+            min_h = -0.25 if early_violation else 0.5
+            eval_min_h = -0.125 if (seed == 0 and episode == 3) else 0.5
+            row = [episode, seed, -10.0, min_h, 3.0 if early_violation else 0.0, -9.0,
+                   eval_min_h, 1.0 if eval_min_h < 0 else 0.0, 1.0, 100.0] + [0.0] * n
+            lines.append(",".join(str(v) for v in row))
+    (tmp_path / "metrics.csv").write_text("\n".join(lines) + "\n")
+    summary = runner.summarise(tmp_path, cfg, seeds=2, compile_seconds=0.0, train_seconds=0.0)
+    # The final window (last 5 episodes) saw no violation at all ...
+    assert summary["train_violations_per_episode"]["per_seed"] == [0.0, 0.0]
+    assert summary["violation_rate"]["per_seed"] == [0.0, 0.0]
+    # ... the whole run did.
+    whole = summary["whole_run"]
+    assert whole["train_violating_episodes"] == [0, 2]
+    assert whole["eval_violating_episodes"] == [1, 0]
+    assert whole["train_min_h"] == [0.5, -0.25]
+    assert whole["eval_min_h"] == [-0.125, 0.5]
+    assert summary["train_violation_steps_total"] == 6.0
