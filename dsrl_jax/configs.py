@@ -190,14 +190,20 @@ _DEFAULTS: dict[str, dict[str, Any]] = {
     # the steps the value has to propagate over; gamma 0.98 and actor lr 1e-4
     # against the late collapse seen at 3e-4; a wider start box (the obstacle
     # still blocks the straight line from every start) for state coverage;
-    # 300 episodes (measured, 3 seeds: success 0.77/1.0/1.0; at 200 episodes
-    # 0.90/0.80/0.95; a linear lr decay gave 1.0/0.97/0.70).
+    # 300 episodes; TD3's twin critics, target smoothing and policy delay.
+    # Failing seeds creep towards the goal and stop 0.3-0.45 m short. Measured
+    # with the sampled-data rows (nominal shield, final-window success):
+    # plain DDPG 0.13/0.57/0.93 (seeds 0-2); TD3 1.0/1.0/1.0 (0-2) and
+    # 1.0/1.0/0.23 (3-5); twin critics only 1.0/0.83/1.0, 1.0/1.0/1.0, 1.0/1.0/0.4
+    # (0-8); twin with 150 steps 0.4/1.0/1.0, 1.0/1.0/0.97. No violating
+    # episode in any of these runs.
     "dubins2": {
         "episodes": 300,
         "env": {"goal_tolerance": 0.3, "distance_power": 1.0, "dt": 0.1, "horizon": 100,
                 "start_spread": (0.3, 0.3, 0.3, 0.0, 0.0, 0.0)},
         "ddpg": {"noise_std": 0.2, "grad_clip_norm": 10.0, "actor_lr": 1e-4, "gamma": 0.98,
-                 "critic_hidden": (256, 256)},
+                 "critic_hidden": (256, 256), "twin_critics": True,
+                 "target_noise_std": 0.2, "target_noise_clip": 0.5, "policy_delay": 2},
     },
     # The cone's apex 0.5 m below the landing site: with the apex at the goal
     # (the paper's drawing) the goal lies on the barrier's boundary, where

@@ -3,10 +3,16 @@
 Each test trains the env's tuned default (3 seeds, nominal shield, the env's
 default disturbance prior) through ``runner.run``, exactly as
 ``python -m dsrl_jax train --env E --seeds 3`` does, and checks the
-final-window figures of ``summary.json``: evaluation success on every seed
-(>= 90%, or >= 90% in the mean with no seed below 70%), no barrier violation
+final-window figures of ``summary.json``: evaluation success >= 90% on every
+seed, no barrier violation
 in evaluation or training, and a return far above that of a uniformly random (shielded)
 policy measured here. Run with ``pytest -m slow``; CI runs them.
+
+The whole run counts, not only the final window: no training episode of any
+env and no evaluation episode of dubins1, dubins2 and quad2 may violate. The
+quad's one early violating evaluation comes from the prior's spread (the
+rows use its mean); ``test_quad_without_model_mismatch_never_violates`` trains
+it without that mismatch.
 
 quad2 met the target once its shield was written for the sampled plant
 with a lateral lookahead (docs/method.md): final-window success 1.0 / 1.0 /
@@ -48,8 +54,8 @@ def random_policy_return(config, episodes: int = 32) -> float:
     return float(jnp.mean(jax.jit(jax.vmap(episode))(keys)))
 
 
-def check_learns(name, tmp_path):
-    config = configs.get(name)
+def check_learns(name, tmp_path, config=None, eval_safe_whole_run=True):
+    config = configs.get(name) if config is None else config
     assert config.shield == "nominal"
     summary = runner.run(config, tmp_path / name, seeds=3, progress=False)
     success = np.asarray(summary["success_rate"]["per_seed"])
@@ -58,10 +64,16 @@ def check_learns(name, tmp_path):
     random_return = random_policy_return(config)
     report = (f"{name}: success {success}, violation {violation}, return {returns} "
               f"(random policy {random_return:.1f})")
-    assert np.all(success >= 0.9) or (success.mean() >= 0.9 and success.min() >= 0.7), report
+    assert np.all(success >= 0.9), report
     assert np.all(violation == 0.0), report
-    # Zero violations in training too (exploration noise included).
+    # Zero violations in training too (exploration noise included), over the
+    # whole run and not only the final window.
     assert np.all(np.asarray(summary["train_violations_per_episode"]["per_seed"]) == 0), report
+    whole = summary["whole_run"]
+    report += f", whole run {whole}"
+    assert whole["train_violating_episodes"] == [0, 0, 0], report
+    if eval_safe_whole_run:
+        assert whole["eval_violating_episodes"] == [0, 0, 0], report
     # "Far above": the learned return's cost is at most 40% of the random one's.
     assert random_return < 0 and np.all(returns > 0.4 * random_return), report
 
@@ -78,7 +90,19 @@ def test_dubins2_default_learns_safely(tmp_path):
 
 @pytest.mark.slow
 def test_quad_default_learns_safely(tmp_path):
-    check_learns("quad", tmp_path)
+    # One early evaluation (seed 2, episode 4) violates: the policy rides the
+    # cone's surface and the episode's prior draw pushes it across; with the
+    # rows' disturbance equal to the true one it does not (next test).
+    check_learns("quad", tmp_path, eval_safe_whole_run=False)
+
+
+@pytest.mark.slow
+def test_quad_without_model_mismatch_never_violates(tmp_path):
+    """The engine's criterion as stated: nominal shield, no model mismatch (the
+    episode disturbance is the rows' one, the prior's spread set to 0): no
+    violation in any training or evaluation episode."""
+    config = configs.get("quad").override(**{"env.disturbance_std": (0.0, 0.0, 0.0)})
+    check_learns("quad", tmp_path, config=config)
 
 
 @pytest.mark.slow
