@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import NamedTuple
 
 from dsrl_jax import evaluate, runner
-from dsrl_jax.configs import LEGACY_ENV_FIELDS, Config
+from dsrl_jax.configs import LEGACY_DDPG_FIELDS, LEGACY_ENV_FIELDS, Config
 from dsrl_jax.policy import load_policy
 from dsrl_jax.shield import MODES
 
@@ -106,8 +106,9 @@ def same_form(config: Config) -> dict:
 def saved_form(saved: dict) -> dict | None:
     """A stored config dict rebuilt through ``Config``, for staleness checks.
 
-    Env fields listed in ``configs.LEGACY_ENV_FIELDS`` (added later, with the
-    value older runs used) are filled in, so such runs still match. Any other
+    Fields listed in ``configs.LEGACY_ENV_FIELDS`` and ``LEGACY_DDPG_FIELDS``
+    (added later, with the value older runs used) are filled in, so such runs
+    still match. Any other
     missing field means the run predates it and is stale (None), as is a
     config that no longer loads.
     """
@@ -116,7 +117,8 @@ def saved_form(saved: dict) -> dict | None:
     except (KeyError, TypeError, ValueError):
         return None
     missing = set(full) - set(saved)
-    for section, legacy in (("env_config", set(LEGACY_ENV_FIELDS)), ("ddpg", set())):
+    for section, legacy in (("env_config", set(LEGACY_ENV_FIELDS)),
+                            ("ddpg", set(LEGACY_DDPG_FIELDS))):
         missing |= set(full[section]) - set(saved.get(section, {})) - legacy
     return None if missing else full
 

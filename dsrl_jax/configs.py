@@ -116,7 +116,7 @@ class Config:
         # its run, not today's default (which may differ per env).
         env_values = {**LEGACY_ENV_FIELDS, **data["env_config"]}
         data["env_config"] = _build(env_cls, env_values)
-        data["ddpg"] = _build(DDPGConfig, data["ddpg"])
+        data["ddpg"] = _build(DDPGConfig, {**LEGACY_DDPG_FIELDS, **data["ddpg"]})
         return cls(**{k: _tupled(v) for k, v in data.items()})
 
     def override(self, **dotted: Any) -> Config:
@@ -143,6 +143,11 @@ class Config:
 # (dubins2 before its sampled-data rows), no lateral lookahead (quad2).
 LEGACY_ENV_FIELDS: dict[str, Any] = {"ambiguity_dims": None, "discrete_time_margin": False,
                                      "lateral_lookahead": 0.0}
+# DDPG options added later; these values run the code the older runs ran
+# (the parameter tree and the updates are unchanged with them).
+LEGACY_DDPG_FIELDS: dict[str, Any] = {"twin_critics": False, "target_noise_std": 0.0,
+                                      "target_noise_clip": 0.5, "policy_delay": 1,
+                                      "intervention_penalty": 0.0}
 
 
 def _tupled(value):
