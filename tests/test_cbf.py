@@ -318,7 +318,7 @@ def test_quad2_sampled_rows_float32_match_float64():
 TWO_DISCS = ((1.5, 1.5, 0.5), (2.4, 0.9, 0.3))
 
 
-def _dubins2_cases(env, rng, count, w_scale=0.1):
+def _dubins2_cases(env, rng, count, w_scale=0.1, turn_scale=1.5):
     """Second-order car states near either disc, turning, with box actions."""
     discs = np.asarray(env.config.obstacles)
     which = discs[rng.integers(len(discs), size=count)]
@@ -327,26 +327,31 @@ def _dubins2_cases(env, rng, count, w_scale=0.1):
     p = which[:, :2] + dist[:, None] * np.c_[np.cos(angle), np.sin(angle)]
     theta = rng.uniform(-np.pi, np.pi, count)
     v = rng.normal(scale=1.0, size=(count, 2))
-    turn = rng.normal(scale=1.5, size=count)
+    turn = rng.normal(scale=turn_scale, size=count)
     lo, hi = np.asarray(env.config.action_low), np.asarray(env.config.action_high)
     u = rng.uniform(lo, hi, size=(count, 3))
     w = rng.normal(scale=w_scale, size=(count, 6))
     return jnp.asarray(np.c_[p, theta, v, turn]), jnp.asarray(u), jnp.asarray(w)
 
 
-@pytest.mark.parametrize("sampled", [True, False], ids=["sampled-data", "continuous"])
-def test_dubins2_rows_keep_the_sampled_plant_safe(sampled):
+@pytest.mark.parametrize("sampled,dt", [(True, 0.05), (True, 0.1), (False, 0.05)],
+                         ids=["sampled-data", "sampled-data-dt0.1", "continuous"])
+def test_dubins2_rows_keep_the_sampled_plant_safe(sampled, dt):
     """dubins2's rows as a discrete-time HOCBF, per disc, on the RK4 step:
     (1) psi~(x) >= 0 implies h(x+) >= (1 - k1 dt) h(x) for every box action,
     (2) a satisfied row implies psi~(x+) >= (1 - k2 dt) psi~(x), with the car
     turning during the step and w on all six components. The paper's
     continuous-time rows do not give (2)."""
     env = envs.make("dubins2", discrete_time_margin=sampled, kappa=(1.5, 2.0),
-                    obstacles=TWO_DISCS)
+                    obstacles=TWO_DISCS, dt=dt)
     k1, k2 = 1.5, 2.0
     rng = np.random.default_rng(7)
     with jax.enable_x64(True):
-        xs, us, ws = _dubins2_cases(env, rng, 8000)
+        # Half of the states turn fast (|turn rate| ~ 5 rad/s), where the
+        # rotation terms of the margin dominate.
+        xs, us, ws = _dubins2_cases(env, rng, 4000)
+        fast = _dubins2_cases(env, rng, 4000, turn_scale=5.0)
+        xs, us, ws = (jnp.concatenate([a, b]) for a, b in zip((xs, us, ws), fast, strict=True))
 
         def check(x, u, w):
             A, b = cbf.constraint_rows(env, x, w, (k1, k2))
@@ -363,7 +368,7 @@ def test_dubins2_rows_keep_the_sampled_plant_safe(sampled):
     if sampled:
         assert psi_gain[held].min() >= -1e-9
         gap = psi_gain[held] - env.dt * row[held]
-        assert gap.min() >= -1e-9 and np.median(gap) < 0.01
+        assert gap.min() >= -1e-9 and np.median(gap) < 0.4 * dt  # slack grows with dt
     else:
         assert psi_gain[held].min() < -1e-3
 
