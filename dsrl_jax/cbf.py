@@ -17,7 +17,8 @@ derivatives come from ``jax.jacfwd`` of the env's own ``barriers`` and
 These rows hold the continuous-time condition at the sampling instant only.
 An env whose zero-order-hold step can cross ``h = 0`` while they hold
 supplies its own rows for the sampled plant (``sampled_data_rows``, used
-by ``quad2``) and/or a margin (``discretisation_margin``, used by ``quad``).
+by ``dubins2`` and ``quad2``) and/or a margin (``discretisation_margin``, used
+by ``quad`` and with those rows).
 """
 
 from __future__ import annotations

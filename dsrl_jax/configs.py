@@ -196,7 +196,8 @@ _DEFAULTS: dict[str, dict[str, Any]] = {
     # against the late collapse seen at 3e-4; a wider start box (the obstacle
     # still blocks the straight line from every start) for state coverage;
     # 300 episodes; TD3's twin critics, target smoothing and policy delay.
-    # Failing seeds creep towards the goal and stop 0.3-0.45 m short. Measured
+    # Failing seeds creep towards the goal and stop 0.3-0.45 m short (replays
+    # of two runs' final policies). Measured
     # with the sampled-data rows (nominal shield, final-window success):
     # plain DDPG 0.13/0.57/0.93 (seeds 0-2); TD3 1.0/1.0/1.0 (0-2) and
     # 1.0/1.0/0.23 (3-5); twin critics only 1.0/0.83/1.0, 1.0/1.0/1.0, 1.0/1.0/0.4

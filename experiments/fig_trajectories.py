@@ -5,11 +5,12 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 
 import jax.numpy as jnp
 import numpy as np
 
-from dsrl_jax import configs, ddpg, load_policy, rollout, runner
+from dsrl_jax import compare, configs, ddpg, load_policy, rollout, runner
 from dsrl_jax.plots import trajectories_2d, trajectories_cone
 from experiments.common import RESULTS, SEEDS, comparison, env_dir
 
@@ -19,8 +20,11 @@ EARLY_EPISODES = 10  # "before convergence": the first chunk of the same seeds
 def early_dsrl(env: str):
     """DSRL after its first episodes: the same seeds' run stopped early."""
     run_dir = env_dir(env) / "dsrl-early"
-    if not (run_dir / "summary.json").exists():
-        cfg = configs.get(env).override(shield="dsrl", episodes=EARLY_EPISODES)
+    cfg = configs.get(env).override(shield="dsrl", episodes=EARLY_EPISODES)
+    saved = run_dir / "config.json"
+    current = (run_dir / "summary.json").exists() and compare.is_current(
+        json.loads(saved.read_text()), cfg)
+    if not current:  # missing, or made with another config (e.g. older rows)
         runner.run(cfg, run_dir, seeds=SEEDS, force=True, progress=False)
     return load_policy(run_dir)
 

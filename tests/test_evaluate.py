@@ -139,7 +139,7 @@ def test_saved_configs_match_only_when_nothing_but_legacy_fields_is_missing():
     old_rows = {**d2, "env_config": {k: v for k, v in d2["env_config"].items()
                                      if k != "discrete_time_margin"}}
     assert configs.Config.from_dict(old_rows).env_config.discrete_time_margin is False
-    assert compare.saved_form(old_rows) != d2
+    assert compare.saved_form(old_rows) is not None and compare.saved_form(old_rows) != d2
     # DDPG options added later (TD3's, the intervention penalty) at their legacy
     # values still match; one that the default sets differently does not.
     td3 = ("twin_critics", "target_noise_std", "target_noise_clip", "policy_delay",
@@ -147,7 +147,8 @@ def test_saved_configs_match_only_when_nothing_but_legacy_fields_is_missing():
     pre_td3 = {**d1, "ddpg": {k: v for k, v in d1["ddpg"].items() if k not in td3}}
     assert compare.saved_form(pre_td3) == d1
     pre_td3_d2 = {**d2, "ddpg": {k: v for k, v in d2["ddpg"].items() if k not in td3}}
-    assert compare.saved_form(pre_td3_d2) != d2  # dubins2 now trains with TD3's fixes
+    # dubins2 now trains with TD3's fixes: loads, but stale
+    assert compare.saved_form(pre_td3_d2) is not None and compare.saved_form(pre_td3_d2) != d2
     no_gamma = {**d1, "ddpg": {k: v for k, v in d1["ddpg"].items() if k != "gamma"}}
     assert compare.saved_form(no_gamma) is None
     assert compare.saved_form({k: v for k, v in d1.items() if k != "omega_lr"}) is None

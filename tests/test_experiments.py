@@ -89,8 +89,8 @@ def test_nominal_stress_dubins2_sampled_rows_stop_the_crossings():
     or without the prior's spread."""
     from experiments.nominal_stress import stress
 
-    continuous = stress("dubins2", episodes=256, discrete_time_margin=False)
-    sampled = stress("dubins2", episodes=256)
+    continuous = stress("dubins2", episodes=512, discrete_time_margin=False)
+    sampled = stress("dubins2", episodes=512)
     assert continuous["no_mismatch"]["crossing_episodes"] > 0
     assert continuous["no_mismatch"]["infeasible_episodes"] == 0
     for case in ("no_mismatch", "prior_draws"):

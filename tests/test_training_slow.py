@@ -9,10 +9,10 @@ in evaluation or training, and a return far above that of a uniformly random (sh
 policy measured here. Run with ``pytest -m slow``; CI runs them.
 
 The whole run counts, not only the final window: no training episode of any
-env and no evaluation episode of dubins1, dubins2 and quad2 may violate. The
-quad's one early violating evaluation comes from the prior's spread (the
-rows use its mean); ``test_quad_without_model_mismatch_never_violates`` trains
-it without that mismatch.
+env and no evaluation episode of dubins1, dubins2 and quad2 may violate (the
+quad: at most its one early evaluation, which its test explains);
+``test_quad_without_model_mismatch_never_violates`` trains the quad with the
+episode disturbance equal to the rows' one.
 
 quad2 met the target once its shield was written for the sampled plant
 with a lateral lookahead (docs/method.md): final-window success 1.0 / 1.0 /
@@ -54,7 +54,7 @@ def random_policy_return(config, episodes: int = 32) -> float:
     return float(jnp.mean(jax.jit(jax.vmap(episode))(keys)))
 
 
-def check_learns(name, tmp_path, config=None, eval_safe_whole_run=True):
+def check_learns(name, tmp_path, config=None, eval_violating_allowed=0):
     config = configs.get(name) if config is None else config
     assert config.shield == "nominal"
     summary = runner.run(config, tmp_path / name, seeds=3, progress=False)
@@ -72,8 +72,7 @@ def check_learns(name, tmp_path, config=None, eval_safe_whole_run=True):
     whole = summary["whole_run"]
     report += f", whole run {whole}"
     assert whole["train_violating_episodes"] == [0, 0, 0], report
-    if eval_safe_whole_run:
-        assert whole["eval_violating_episodes"] == [0, 0, 0], report
+    assert sum(whole["eval_violating_episodes"]) <= eval_violating_allowed, report
     # "Far above": the learned return's cost is at most 40% of the random one's.
     assert random_return < 0 and np.all(returns > 0.4 * random_return), report
 
@@ -90,10 +89,12 @@ def test_dubins2_default_learns_safely(tmp_path):
 
 @pytest.mark.slow
 def test_quad_default_learns_safely(tmp_path):
-    # One early evaluation (seed 2, episode 4) violates: the policy rides the
-    # cone's surface and the episode's prior draw pushes it across; with the
-    # rows' disturbance equal to the true one it does not (next test).
-    check_learns("quad", tmp_path, eval_safe_whole_run=False)
+    # One early evaluation (seed 2, episode 4, h = -0.53) violates: the policy
+    # rides the cone's surface and the episode's prior draw pushes it across.
+    # Replaying that policy (a 5-episode run reproduces it) over 256 episodes:
+    # 27% violate with prior draws, none with the rows' disturbance as the
+    # plant's. The next test trains without that mismatch.
+    check_learns("quad", tmp_path, eval_violating_allowed=1)
 
 
 @pytest.mark.slow
