@@ -255,16 +255,13 @@ def summarise(run_dir, config: Config, seeds: int, compile_seconds: float,
     out["train_violation_steps_total"] = float(sum(r["violations"] for r in rows))
     # Whole-run safety, not only the final window: early policies press
     # hardest against the barrier.
+    by_seed = [[r for r in rows if r["seed"] == s] for s in range(seeds)]
     out["whole_run"] = {
-        "train_violating_episodes": [
-            int(sum(r["violations"] > 0 for r in rows if r["seed"] == s)) for s in range(seeds)],
-        "eval_violating_episodes": [
-            int(sum(r["eval_violation_rate"] > 0 for r in rows if r["seed"] == s))
-            for s in range(seeds)],
-        "train_min_h": [float(min(r["min_h"] for r in rows if r["seed"] == s))
-                        for s in range(seeds)],
-        "eval_min_h": [float(min(r["eval_min_h"] for r in rows if r["seed"] == s))
-                       for s in range(seeds)],
+        "train_violating_episodes": [sum(r["violations"] > 0 for r in rs) for rs in by_seed],
+        "eval_violating_episodes": [sum(r["eval_violation_rate"] > 0 for r in rs)
+                                    for rs in by_seed],
+        "train_min_h": [min(r["min_h"] for r in rs) for rs in by_seed],
+        "eval_min_h": [min(r["eval_min_h"] for r in rs) for rs in by_seed],
     }
     out["steps_per_s"] = float(rows[-1]["steps_per_s"])
     out["compile_seconds"] = compile_seconds

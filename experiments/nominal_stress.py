@@ -33,12 +33,11 @@ from experiments.make_table import COMMITTED
 
 def penetration(env, states: jax.Array) -> jax.Array:
     """Worst depth (m) inside the unsafe set: max over steps of -h / ||dh/dp||, 0 if safe."""
+    position = len(env.config.goal)  # the position components lead the state
+
     def depth(x):
-        h = env.barriers(x)
-        grad = jax.vmap(jax.grad(lambda y, j: env.barriers(y)[j]), in_axes=(None, 0))(
-            x, jnp.arange(h.shape[0]))
-        position = 3 if env.name.startswith("quad") else 2
-        norm = jnp.linalg.norm(grad[:, :position], axis=-1)
+        h, jac = env.barriers(x), jax.jacfwd(env.barriers)(x)
+        norm = jnp.linalg.norm(jac[:, :position], axis=-1)
         return jnp.max(jnp.maximum(-h, 0.0) / jnp.maximum(norm, 1e-6))
 
     return jnp.max(jax.vmap(depth)(states))
@@ -84,8 +83,8 @@ def stress(name: str, episodes: int, seed: int = 0, **env_overrides) -> dict:
     env = config.make_env()
     params = shield_lib.ShieldParams(mode="nominal", kappa=config.class_k, radius=0.0)
     omega_hat = env.disturbance_mean
-    box_lo, box_hi = (jnp.asarray(b) for b in TARGET_BOX[name[:4] if name.startswith("quad")
-                                                       else "dubins"])
+    family = "quad" if name.startswith("quad") else "dubins"
+    box_lo, box_hi = (jnp.asarray(b) for b in TARGET_BOX[family])
 
     def episode(key, from_prior):
         k_x, k_w, k_t, k_p, k_d = jax.random.split(key, 5)

@@ -206,6 +206,60 @@ def test_quad_rows_give_discrete_time_safety_only_with_the_margin(margin):
         assert worst < -1e-3
 
 
+def _step_gains(env, xs, us, ws, kappa):
+    """Per case and barrier (N, k): the row A u + b, psi~(x), and the two
+    implications' slacks h(x+) - (1 - k1 dt) h(x), psi~(x+) - (1 - k2 dt) psi~(x)
+    on the env's own step."""
+    k1, k2 = kappa
+
+    def check(x, u, w):
+        A, b = cbf.constraint_rows(env, x, w, kappa)
+        x_next = env.transition(x, u, w)
+        h, h_next = env.barriers(x), env.barriers(x_next)
+        psi = jnp.atleast_1d(env.sampled_barrier(x, w))
+        psi_next = jnp.atleast_1d(env.sampled_barrier(x_next, w))
+        return (A @ u + b, psi, h_next - (1 - k1 * env.dt) * h,
+                psi_next - (1 - k2 * env.dt) * psi)
+
+    return tuple(map(np.asarray, jax.vmap(check)(xs, us, ws)))
+
+
+def _assert_robust_rows_hold(env, xs, us, centres, true_ws, kappa, radius):
+    """The first barrier's robust row (for the ball around each centre) keeps
+    psi~ built for the ball, and psi~ >= 0 keeps h, under the true ws."""
+    from dsrl_jax import dro
+
+    def check(x, u, centre, w):
+        A, b = dro.robust_rows(env, x, centre, kappa, radius)
+        x_next = env.transition(x, u, w)
+        psi = jnp.atleast_1d(env.sampled_barrier(x, centre, radius))[0]
+        psi_next = jnp.atleast_1d(env.sampled_barrier(x_next, centre, radius))[0]
+        h_gain = env.barriers(x_next)[0] - (1 - env.dt) * env.barriers(x)[0]
+        return A[0] @ u + b[0], psi, h_gain, psi_next - (1 - env.dt) * psi
+
+    row, psi, h_gain, psi_gain = map(np.asarray, jax.vmap(check)(xs, us, centres, true_ws))
+    held, inside = row >= 0, psi >= 0
+    assert held.sum() > 500 and inside.sum() > 500
+    assert psi_gain[held].min() >= -1e-9
+    assert h_gain[inside].min() >= -1e-9
+
+
+def _assert_float32_rows_match_float64(env, xs, ws):
+    """The hand-expanded rows lose nothing to cancellation in float32. b may
+    cancel against A u (quad2's gravity enters both), so the row's own float32
+    scale is |b| + |A| |u|; the rows stay within a few eps of it."""
+    rows = jax.vmap(lambda x, w: cbf.constraint_rows(env, x, w, (1.0, 1.0)))
+    A32, b32 = rows(xs.astype(jnp.float32), ws.astype(jnp.float32))
+    with jax.enable_x64(True):
+        A64, b64 = rows(jnp.asarray(np.asarray(xs), jnp.float64),
+                        jnp.asarray(np.asarray(ws), jnp.float64))
+        A64, b64 = np.asarray(A64), np.asarray(b64)
+    u_size = float(np.linalg.norm(env.config.action_high))
+    scale = 1.0 + np.abs(b64) + np.linalg.norm(A64, axis=-1) * u_size
+    assert np.max(np.abs(np.asarray(b32) - b64) / scale) < 2e-6
+    np.testing.assert_allclose(np.asarray(A32), A64, rtol=1e-5, atol=1e-5)
+
+
 def _quad2_cases(env, rng, count, w_scale=0.1):
     """Double-integrator states near the cone's surface, box actions, disturbances."""
     r = _cone_states(env, rng, count) + np.asarray(env.config.apex)
@@ -233,15 +287,7 @@ def test_quad2_rows_keep_the_sampled_plant_safe(sampled, lookahead):
     with jax.enable_x64(True):
         xs, us, ws = _quad2_cases(env, rng, 6000)
 
-        def check(x, u, w):
-            A, b = cbf.constraint_rows(env, x, w, (k1, k2))
-            x_next = env.transition(x, u, w)
-            h, h_next = env.barriers(x)[0], env.barriers(x_next)[0]
-            psi, psi_next = env.sampled_barrier(x, w), env.sampled_barrier(x_next, w)
-            return A[0] @ u + b[0], psi, h_next - (1 - k1 * env.dt) * h, psi_next - (
-                1 - k2 * env.dt) * psi
-
-        row, psi, h_gain, psi_gain = map(np.asarray, jax.vmap(check)(xs, us, ws))
+        row, psi, h_gain, psi_gain = _step_gains(env, xs, us, ws, (k1, k2))
     inside, held = psi >= 0, row >= 0
     assert inside.sum() > 1000 and held.sum() > 1000
     assert h_gain[inside].min() >= -1e-9  # (1) does not depend on the row
@@ -280,20 +326,7 @@ def test_quad2_robust_rows_hold_for_every_force_in_the_ball():
         us = us.at[1500:].set(jnp.asarray(corners))
         true_ws = centres.at[:, 3:].add(radius * jnp.asarray(d))
 
-        def check(x, u, centre, w):
-            A, b = dro.robust_rows(env, x, centre, k, radius)
-            x_next = env.transition(x, u, w)
-            psi = env.sampled_barrier(x, centre, radius)
-            psi_next = env.sampled_barrier(x_next, centre, radius)
-            h_gain = env.barriers(x_next)[0] - (1 - env.dt) * env.barriers(x)[0]
-            return A[0] @ u + b[0], psi, h_gain, psi_next - (1 - env.dt) * psi
-
-        row, psi, h_gain, psi_gain = map(
-            np.asarray, jax.vmap(check)(xs, us, centres, true_ws))
-    held, inside = row >= 0, psi >= 0
-    assert held.sum() > 500 and inside.sum() > 500
-    assert psi_gain[held].min() >= -1e-9
-    assert h_gain[inside].min() >= -1e-9
+        _assert_robust_rows_hold(env, xs, us, centres, true_ws, k, radius)
 
 
 def test_quad2_sampled_rows_float32_match_float64():
@@ -301,18 +334,7 @@ def test_quad2_sampled_rows_float32_match_float64():
     env = envs.make("quad2", cone_apex_depth=0.5)
     rng = np.random.default_rng(5)
     xs, _, ws = _quad2_cases(env, rng, 2000)
-    rows = jax.vmap(lambda x, w: cbf.constraint_rows(env, x, w, (1.0, 1.0)))
-    A32, b32 = rows(xs.astype(jnp.float32), ws.astype(jnp.float32))
-    with jax.enable_x64(True):
-        A64, b64 = rows(jnp.asarray(np.asarray(xs), jnp.float64),
-                        jnp.asarray(np.asarray(ws), jnp.float64))
-        A64, b64 = np.asarray(A64), np.asarray(b64)
-    # b cancels against A u (gravity enters both), so the row's own float32
-    # scale is |b| + |A| |u|; the hand expansion stays within a few eps of it.
-    u_size = float(np.linalg.norm(env.config.action_high))
-    scale = 1.0 + np.abs(b64) + np.linalg.norm(A64, axis=-1) * u_size
-    assert np.max(np.abs(np.asarray(b32) - b64) / scale) < 2e-6
-    np.testing.assert_allclose(np.asarray(A32), A64, rtol=1e-5, atol=1e-5)
+    _assert_float32_rows_match_float64(env, xs, ws)
 
 
 TWO_DISCS = ((1.5, 1.5, 0.5), (2.4, 0.9, 0.3))
@@ -353,15 +375,7 @@ def test_dubins2_rows_keep_the_sampled_plant_safe(sampled, dt):
         fast = _dubins2_cases(env, rng, 4000, turn_scale=5.0)
         xs, us, ws = (jnp.concatenate([a, b]) for a, b in zip((xs, us, ws), fast, strict=True))
 
-        def check(x, u, w):
-            A, b = cbf.constraint_rows(env, x, w, (k1, k2))
-            x_next = env.transition(x, u, w)
-            h, h_next = env.barriers(x), env.barriers(x_next)
-            psi, psi_next = env.sampled_barrier(x, w), env.sampled_barrier(x_next, w)
-            return A @ u + b, psi, h_next - (1 - k1 * env.dt) * h, psi_next - (
-                1 - k2 * env.dt) * psi
-
-        row, psi, h_gain, psi_gain = map(np.asarray, jax.vmap(check)(xs, us, ws))
+        row, psi, h_gain, psi_gain = _step_gains(env, xs, us, ws, (k1, k2))
     inside, held = psi >= 0, row >= 0
     assert inside[:, 1].sum() > 1000 and held[:, 1].sum() > 1000  # the second disc too
     assert h_gain[inside].min() >= -1e-9
@@ -377,7 +391,6 @@ def test_dubins2_robust_rows_hold_for_every_force_in_the_ball():
     """The robust row keeps psi~ (built for the ball) decreasing at most
     geometrically for every true force within the radius, including the
     row's own worst force with box-corner actions."""
-    from dsrl_jax import dro
 
     env = envs.make("dubins2")
     k, radius = (1.0, 1.0), 0.5
@@ -398,32 +411,11 @@ def test_dubins2_robust_rows_hold_for_every_force_in_the_ball():
         us = us.at[2000:].set(jnp.asarray(np.where(rng.uniform(size=(2000, 3)) < 0.5, lo, hi)))
         true_ws = centres.at[:, 3:].add(radius * jnp.asarray(d))
 
-        def check(x, u, centre, w):
-            A, b = dro.robust_rows(env, x, centre, k, radius)
-            x_next = env.transition(x, u, w)
-            psi = env.sampled_barrier(x, centre, radius)
-            psi_next = env.sampled_barrier(x_next, centre, radius)
-            h_gain = env.barriers(x_next) - (1 - env.dt) * env.barriers(x)
-            return A[0] @ u + b[0], psi[0], h_gain[0], psi_next[0] - (1 - env.dt) * psi[0]
-
-        row, psi, h_gain, psi_gain = map(
-            np.asarray, jax.vmap(check)(xs, us, centres, true_ws))
-    held, inside = row >= 0, psi >= 0
-    assert held.sum() > 500 and inside.sum() > 500
-    assert psi_gain[held].min() >= -1e-9
-    assert h_gain[inside].min() >= -1e-9
+        _assert_robust_rows_hold(env, xs, us, centres, true_ws, k, radius)
 
 
 def test_dubins2_sampled_rows_float32_match_float64():
     env = envs.make("dubins2", obstacles=TWO_DISCS)
     rng = np.random.default_rng(5)
     xs, _, ws = _dubins2_cases(env, rng, 2000)
-    rows = jax.vmap(lambda x, w: cbf.constraint_rows(env, x, w, (1.0, 1.0)))
-    A32, b32 = rows(xs.astype(jnp.float32), ws.astype(jnp.float32))
-    with jax.enable_x64(True):
-        A64, b64 = rows(jnp.asarray(np.asarray(xs), jnp.float64),
-                        jnp.asarray(np.asarray(ws), jnp.float64))
-        A64, b64 = np.asarray(A64), np.asarray(b64)
-    scale = 1.0 + np.abs(b64) + np.linalg.norm(A64, axis=-1) * np.sqrt(3.0)
-    assert np.max(np.abs(np.asarray(b32) - b64) / scale) < 2e-6
-    np.testing.assert_allclose(np.asarray(A32), A64, rtol=1e-5, atol=1e-5)
+    _assert_float32_rows_match_float64(env, xs, ws)

@@ -14,7 +14,8 @@ from dsrl_jax.envs.base import ControlAffineEnv, EnvConfig, distance_term
 
 
 def _row_norms(v: jax.Array) -> jax.Array:
-    """``||v_j||`` of each row, with a finite gradient at 0."""
+    """``||v_j||`` of each row, with a finite gradient at 0 (``distance_term``
+    norms a whole array; its ``** 0.5`` has other gradient bits than sqrt)."""
     sq = jnp.sum(v**2, axis=-1)
     return jnp.where(sq > 0, jnp.sqrt(jnp.where(sq > 0, sq, 1.0)), 0.0)
 
