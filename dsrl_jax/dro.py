@@ -50,8 +50,10 @@ def ascent_step(omega, grad, center, radius, lr, normalize: bool = True):
     not depend on the reward scale of the environment.
     """
     if normalize:
+        # A zero gradient makes no step; a non-finite one stays non-finite (so
+        # the trainer's divergence check sees it) instead of becoming no step.
         gnorm = jnp.linalg.norm(grad)
-        grad = jnp.where(gnorm > 0, grad / jnp.where(gnorm > 0, gnorm, 1.0), 0.0)
+        grad = jnp.where(gnorm == 0, 0.0, grad / jnp.where(gnorm == 0, 1.0, gnorm))
     return project_ball(omega + lr * grad, center, radius)
 
 

@@ -103,8 +103,9 @@ def make_train_fns(config: Config) -> TrainFns:
             x0s = jax.vmap(env.sample_initial_state)(jax.random.split(k_x, config.omega_samples))
             omega0s = buffer_sample(buffer, k_w, config.omega_samples).omega0
             loss, grad = jax.value_and_grad(omega_loss_of)(omega, learner, x0s, omega0s)
-            # Ascent within the ambiguity set's components only.
-            grad = grad * env.ambiguity_mask
+            # Ascent within the ambiguity set's components only; `where`, not a
+            # product, so a component outside the set cannot leak a NaN in.
+            grad = jnp.where(env.ambiguity_mask, grad, 0.0)
             new = dro.ascent_step(omega, grad, center, radius, config.omega_lr,
                                   config.omega_normalize)
             return new, loss

@@ -51,6 +51,25 @@ def _random_state(env, rng):
 
 
 @pytest.mark.parametrize("name", NAMES)
+def test_rows_have_a_finite_omega_jacobian_at_a_zero_disturbance(name):
+    """The omega ascent and the robust rows differentiate the rows in omega at
+    the prior's mean, whose components are 0. dubins2's margin once took
+    linalg.norm of the zero force there (NaN gradient), which froze the
+    ascent whenever the ball left the forces out."""
+    env = envs.make(name)
+    rng = np.random.default_rng(3)
+    xs = jnp.asarray(np.stack([_random_state(env, rng) for _ in range(16)]), jnp.float32)
+    zero = jnp.zeros(env.state_size)
+    kappa = env.config.kappa
+    jac = jax.vmap(jax.jacrev(lambda w, x: cbf.constraint_rows(env, x, w, kappa)[1]),
+                   in_axes=(None, 0))(zero, xs)
+    fwd = jax.vmap(jax.jacfwd(lambda w, x: cbf.constraint_rows(env, x, w, kappa)[1]),
+                   in_axes=(None, 0))(zero, xs)
+    assert np.all(np.isfinite(jac)) and np.all(np.isfinite(fwd))
+    np.testing.assert_allclose(jac, fwd, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("name", NAMES)
 def test_rows_match_hand_derivation(name):
     env = envs.make(name)
     rng = np.random.default_rng(0)

@@ -32,6 +32,15 @@ def test_ascent_never_leaves_the_ball(w, g, rho, lr):
         assert float(jnp.linalg.norm(w1 - c)) <= rho * (1 + 1e-5)
 
 
+def test_ascent_step_zero_gradient_stays_and_nan_gradient_is_not_hidden():
+    c, w = jnp.zeros(3), jnp.array([0.1, -0.2, 0.0])
+    np.testing.assert_array_equal(dro.ascent_step(w, jnp.zeros(3), c, 0.5, 0.05), w)
+    # A NaN must reach omega (the trainer then stops as diverged); the old
+    # normalisation turned it into a silent zero step.
+    bad = dro.ascent_step(w, jnp.array([1.0, jnp.nan, 0.0]), c, 0.5, 0.05)
+    assert not np.all(np.isfinite(bad))
+
+
 def test_project_ball_gradient_finite_at_centre():
     g = jax.jacfwd(lambda w: dro.project_ball(w, jnp.zeros(3), 0.5))(jnp.zeros(3))
     np.testing.assert_allclose(g, np.eye(3))

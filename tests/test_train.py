@@ -34,6 +34,23 @@ def test_learned_omega_stays_in_the_ambiguity_dims():
     assert np.all(np.abs(omega[..., 1]) > 0)  # it did move, along w_y
 
 
+def test_omega_ascent_moves_when_the_ball_leaves_the_forces_out():
+    """dubins2 with the ambiguity set on the position drift only: the forces of
+    omega stay at the prior mean 0, where the rows' gradient must be finite."""
+    cfg = configs.get("dubins2").override(
+        shield="dsrl", episodes=4, chunk_episodes=2, warmup_steps=30, buffer_capacity=500,
+        omega_steps=2, **{"env.horizon": 20, "env.ambiguity_dims": (0, 1),
+                          # heading into the disc, so the shield acts and omega matters
+                          "env.start": (0.6, 0.6, 0.0, 0.4, 0.4, 0.0), "env.rho": 0.2,
+                          "env.start_spread": (0.0,) * 6,
+                          "env.shift_dims": (0, 1), "ddpg.batch_size": 16,
+                          "ddpg.actor_hidden": (16,), "ddpg.critic_hidden": (16,)})
+    _, metrics = jax.jit(jax.vmap(train.make_train(cfg)))(runner.seed_keys(0, 2))
+    omega = np.asarray(metrics["omega"])  # (seeds, episodes, 6)
+    assert np.all(np.isfinite(omega)) and np.all(omega[..., 2:] == 0.0)
+    assert np.all(np.abs(np.diff(omega[..., :2], axis=1)).sum(axis=(1, 2)) > 0)  # it moved
+
+
 @pytest.fixture(scope="module")
 def sweep_result():
     cfg = tiny()

@@ -230,7 +230,11 @@ class Dubins2(_DubinsBase):
         hi = jnp.asarray(c.action_high, x.dtype)
         reach = jnp.maximum(jnp.abs(lo), jnp.abs(hi))
         u_xy = jnp.linalg.norm(reach[:2])
-        accel = u_xy + jnp.linalg.norm(omega[3:5]) + radius
+        # The force's norm with a finite gradient at a zero force (the prior's
+        # mean): linalg.norm's is NaN there, which froze the omega ascent.
+        nonzero = jnp.sum(omega[3:5] ** 2) > 0
+        force = jnp.where(nonzero, jnp.linalg.norm(jnp.where(nonzero, omega[3:5], 1.0)), 0.0)
+        accel = u_xy + force + radius
         alpha = jnp.maximum(jnp.abs(lo[2] + omega[5]), jnp.abs(hi[2] + omega[5])) + radius
         turn = jnp.abs(x[5] + omega[2]) + radius
         return u_xy, accel, alpha, turn
