@@ -166,6 +166,10 @@ def parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = parser().parse_args(argv)
+    if argv is None:  # run as a program: SIGTERM stops it like Ctrl-C (exit 130)
+        from dsrl_jax import interrupts
+
+        interrupts.interrupt_on_sigterm()
     try:
         if getattr(args, "seeds", 1) < 1:
             raise UsageError(f"--seeds must be >= 1, got {args.seeds}")

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import json
 import multiprocessing
+import os
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import NamedTuple
 
-from dsrl_jax import evaluate, runner
+from dsrl_jax import evaluate, interrupts, runner
 from dsrl_jax.configs import LEGACY_DDPG_FIELDS, LEGACY_ENV_FIELDS, Config
 from dsrl_jax.policy import load_policy
 from dsrl_jax.shield import MODES
@@ -51,20 +52,35 @@ def pending_trainings(config: Config, out_dir, seeds: int = 5, modes=MODES,
 
 
 def train_all(pending: list[PendingRun], jobs: int = 1, progress: bool = True,
-              log=print) -> None:
-    """Run ``pending_trainings`` output, ``jobs`` at a time in spawned processes."""
+              log=print, train_fn=_train_mode) -> None:
+    """Run ``pending_trainings`` output, ``jobs`` at a time in spawned processes.
+
+    ``train_fn(run, progress)`` trains one entry (a module-level function, so
+    spawned workers can import it). Ctrl-C or a SIGTERM (with
+    ``interrupts.interrupt_on_sigterm``) stops every worker through the
+    runner's interrupt path; a worker whose parent dies stops too.
+    """
     if jobs < 1:
         raise ValueError(f"jobs must be >= 1, got {jobs}")
     if jobs == 1 or len(pending) <= 1:
         for run in pending:
-            _train_mode(run, progress)
+            train_fn(run, progress)
         return
     # spawn, not fork: a forked JAX runtime can deadlock.
     ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
-        futures = [pool.submit(_train_mode, run, False) for run in pending]
-        for future in as_completed(futures):
-            log(f"trained {future.result()}")
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx,
+                             initializer=interrupts.stop_with_parent,
+                             initargs=(os.getpid(),)) as pool:
+        futures = [pool.submit(interrupts.run_task, train_fn, run, False) for run in pending]
+        try:
+            for future in as_completed(futures):
+                log(f"trained {future.result()}")
+        except interrupts.Terminated:
+            # A SIGTERM reached this process only (Ctrl-C reaches the whole
+            # group): pass it on, so the workers checkpoint and stop.
+            interrupts.interrupt_children()
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
 
 
 def compare(config: Config, out_dir, seeds: int = 5, modes=MODES, episodes_eval: int = 32,

@@ -11,7 +11,7 @@ import shutil
 import time
 from pathlib import Path
 
-from dsrl_jax import compare, configs
+from dsrl_jax import compare, configs, interrupts
 from dsrl_jax.machine import describe
 from experiments import (
     fig_learning_curves,
@@ -101,4 +101,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    interrupts.interrupt_on_sigterm()  # kill PID stops the workers too, as Ctrl-C does
     raise SystemExit(main())
