@@ -142,7 +142,7 @@ class Config:
 # the older runs effectively used: the whole ball, the continuous-time rows
 # (dubins2 before its sampled-data rows), no lateral lookahead (quad2).
 LEGACY_ENV_FIELDS: dict[str, Any] = {"ambiguity_dims": None, "discrete_time_margin": False,
-                                     "lateral_lookahead": 0.0}
+                                     "lateral_lookahead": 0.0, "step_penalty_until_goal": False}
 # DDPG options added later; these values run the code the older runs ran
 # (the parameter tree and the updates are unchanged with them).
 LEGACY_DDPG_FIELDS: dict[str, Any] = {"twin_critics": False, "target_noise_std": 0.0,

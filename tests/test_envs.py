@@ -269,3 +269,21 @@ def test_quad_cone_apex_below_the_landing_site():
     assert float(envs.make("quad").barriers(jnp.zeros(3))[0]) == 0.0  # the paper's apex
     with pytest.raises(ValueError, match="cone_apex_depth"):
         envs.make("quad", cone_apex_depth=-0.1)
+
+
+@pytest.mark.parametrize("name", ["dubins1", "dubins2"])
+def test_step_penalty_until_goal_stops_at_the_tolerance(name):
+    """The paper's s is a minimum-time cost: with step_penalty_until_goal it is
+    charged on steps ending outside the goal tolerance only; without it, on
+    every step (a constant under a fixed horizon), as before."""
+    always, until = envs.make(name), envs.make(name, step_penalty_until_goal=True)
+    goal, tol, s = np.asarray(always.config.goal), always.config.goal_tolerance, 0.1
+    x = np.zeros(always.state_size, np.float32)
+    u = jnp.zeros(always.action_size)
+    for dist, charged in ((0.5 * tol, False), (0.99 * tol, False), (1.01 * tol, True),
+                          (3.0, True)):
+        x[:2] = goal + dist * np.array([0.6, 0.8])
+        xj = jnp.asarray(x)
+        r_always, r_until = float(always.reward(xj, u, xj)), float(until.reward(xj, u, xj))
+        assert r_until == pytest.approx(r_always + (0.0 if charged else s), abs=1e-6)
+    assert until.config.step_penalty == always.config.step_penalty == s

@@ -3,6 +3,7 @@
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from experiments import make_table
@@ -95,3 +96,28 @@ def test_nominal_stress_dubins2_sampled_rows_stop_the_crossings():
     assert continuous["no_mismatch"]["infeasible_episodes"] == 0
     for case in ("no_mismatch", "prior_draws"):
         assert sampled[case]["crossing_episodes"] == 0 and sampled[case]["worst_h"] > 0
+
+
+def test_settling_offset_of_a_memoryless_pd_controller_is_force_over_gain():
+    """What diagnose_settling measures: a state-feedback policy with position
+    gain K under a constant force f comes to rest |f| / K from the goal."""
+    import jax.numpy as jnp
+
+    from dsrl_jax import envs
+    from dsrl_jax.shield import ShieldParams
+    from experiments.diagnose_settling import settle
+
+    env = envs.make("dubins2", start=(2.5, 2.5, 0.3, 0.0, 0.0, 0.0))
+    gain, damping = 2.0, 2.5
+
+    def pd(obs):  # obs: (p - goal, sin theta, cos theta, v, theta rate)
+        s, c = obs[2], obs[3]
+        world = -gain * obs[0:2] - damping * obs[4:6]
+        body = jnp.array([c * world[0] + s * world[1], -s * world[0] + c * world[1]])
+        return jnp.concatenate([body, jnp.array([-jnp.arctan2(s, c) - obs[6]])])
+
+    x0 = jnp.asarray(env.config.start)
+    force = jnp.zeros(6).at[3].set(0.4).at[4].set(-0.3)
+    m = settle(env, pd, force, ShieldParams(mode="none", kappa=(1.0, 1.0)), x0, force, 400)
+    assert float(m["tail_distance"]) == pytest.approx(0.5 / gain, abs=5e-3)
+    assert float(m["tail_speed"]) < 1e-3

@@ -39,6 +39,11 @@ class DubinsConfig(EnvConfig):
             ``h = ||p - c||^2 - radius^2`` each.
         distance_weight: d in ``R = -d ||p - p_f||^2 - s``.
         step_penalty: s, the per-step cost (minimum-time incentive).
+        step_penalty_until_goal: charge s only on steps that end outside the
+            goal tolerance. Without termination at the goal (episodes have a
+            fixed horizon) a cost on every step is a constant that no policy
+            can change, so the paper's "minimum time goal-reaching" needs it
+            to stop at the goal. False (default) keeps the constant cost.
         distance_power: exponent of the goal distance in the reward; 2 is the
             paper's ``||p - p_f||^2``, 1 keeps a non-vanishing pull at the goal.
     """
@@ -47,6 +52,7 @@ class DubinsConfig(EnvConfig):
     obstacles: tuple[tuple[float, float, float], ...] = ((1.5, 1.5, 0.5),)
     distance_weight: float = 1.0
     step_penalty: float = 0.1
+    step_penalty_until_goal: bool = False
     distance_power: float = 2.0
 
     def __post_init__(self):
@@ -95,8 +101,12 @@ class _DubinsBase(ControlAffineEnv):
 
     def _position_cost(self, x: jax.Array) -> jax.Array:
         c = self.config
-        return c.distance_weight * distance_term(self._goal_offset(x), c.distance_power) + \
-            c.step_penalty
+        offset = self._goal_offset(x)
+        step = c.step_penalty
+        if c.step_penalty_until_goal:
+            outside = jnp.sum(offset**2) > c.goal_tolerance**2
+            step = jnp.where(outside, c.step_penalty, 0.0)
+        return c.distance_weight * distance_term(offset, c.distance_power) + step
 
 
 @dataclasses.dataclass(frozen=True)
