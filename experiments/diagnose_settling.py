@@ -27,9 +27,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dsrl_jax import ddpg, rollout
+from dsrl_jax import ddpg, load_policy, rollout
 from dsrl_jax import evaluate as ev
-from dsrl_jax import load_policy
 from experiments.common import RESULTS, env_dir, write_json
 from experiments.make_table import COMMITTED
 

@@ -153,3 +153,14 @@ def test_saved_configs_match_only_when_nothing_but_legacy_fields_is_missing():
     assert compare.saved_form(no_gamma) is None
     assert compare.saved_form({k: v for k, v in d1.items() if k != "omega_lr"}) is None
     assert compare.saved_form({**d1, "env": "cartpole"}) is None
+
+
+def test_machine_line_names_the_vector_extension():
+    """Reports record the CPU's vector width: XLA's CPU rounding follows it."""
+    from dsrl_jax import machine
+
+    assert machine.vector_extension({"fpu", "avx", "avx2", "avx512f"}) == "AVX-512"
+    assert machine.vector_extension({"avx", "avx2"}) == "AVX2"
+    assert machine.vector_extension({"sse2"}) is None
+    line = machine.describe()
+    assert "cores, Python" in line and "jax" in line
