@@ -202,11 +202,18 @@ _DEFAULTS: dict[str, dict[str, Any]] = {
     # plain DDPG 0.13/0.57/0.93 (seeds 0-2); TD3 1.0/1.0/1.0 (0-2) and
     # 1.0/1.0/0.23 (3-5); twin critics only 1.0/0.83/1.0, 1.0/1.0/1.0, 1.0/1.0/0.4
     # (0-8); twin with 150 steps 0.4/1.0/1.0, 1.0/1.0/0.97. No violating
-    # episode in any of these runs.
+    # episode in any of these runs. Those figures came from an earlier host; on
+    # an AVX2 host the same TD3 default gave 1.0/0.0/1.0 (seed 1 reached 1.0,
+    # then settled 0.3 m off in its last 60 episodes). The paper's s is a
+    # minimum-time cost, and with a fixed horizon a cost on every step is a
+    # constant, so it is charged only outside the goal tolerance
+    # (step_penalty_until_goal): s = 0.1 left seed 1's collapse (0.40 -> 0.0);
+    # s = 0.5 gave 1.0/1.0/1.0 and s = 1.0 1.0/1.0/1.0 with deeper dips.
     "dubins2": {
         "episodes": 300,
         "env": {"goal_tolerance": 0.3, "distance_power": 1.0, "dt": 0.1, "horizon": 100,
-                "start_spread": (0.3, 0.3, 0.3, 0.0, 0.0, 0.0)},
+                "start_spread": (0.3, 0.3, 0.3, 0.0, 0.0, 0.0),
+                "step_penalty": 0.5, "step_penalty_until_goal": True},
         "ddpg": {"noise_std": 0.2, "grad_clip_norm": 10.0, "actor_lr": 1e-4, "gamma": 0.98,
                  "critic_hidden": (256, 256), "twin_critics": True,
                  "target_noise_std": 0.2, "target_noise_clip": 0.5, "policy_delay": 2},
