@@ -12,7 +12,7 @@ import sys
 import time
 from pathlib import Path
 
-from dsrl_jax import configs, envs
+from dsrl_jax import configs, envs, interrupts
 from dsrl_jax.shield import MODES
 
 
@@ -80,8 +80,8 @@ def _train(args) -> int:
     except runner.TrainingDiverged as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt:
-        return 130
+    except KeyboardInterrupt as exc:
+        return interrupts.exit_code(exc)
     print(f"{run_dir}: success {summary['success_rate']['mean']:.2f} "
           f"violation rate {summary['violation_rate']['mean']:.3f} "
           f"return {summary['return']['mean']:.1f} "
@@ -120,8 +120,8 @@ def _compare(args) -> int:
                               force=args.force, progress=not args.quiet, jobs=args.jobs)
     except runner.RunError as exc:
         raise UsageError(str(exc)) from None
-    except KeyboardInterrupt:
-        return 130
+    except KeyboardInterrupt as exc:
+        return interrupts.exit_code(exc)
     print(compare.markdown_table(res))
     return 0
 
@@ -166,9 +166,7 @@ def parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = parser().parse_args(argv)
-    if argv is None:  # run as a program: SIGTERM stops it like Ctrl-C (exit 130)
-        from dsrl_jax import interrupts
-
+    if argv is None:  # run as a program: SIGTERM stops it like Ctrl-C (exit 143)
         interrupts.interrupt_on_sigterm()
     try:
         if getattr(args, "seeds", 1) < 1:

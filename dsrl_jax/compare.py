@@ -71,13 +71,15 @@ def train_all(pending: list[PendingRun], jobs: int = 1, progress: bool = True,
     with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx,
                              initializer=interrupts.stop_with_parent,
                              initargs=(os.getpid(),)) as pool:
-        futures = [pool.submit(interrupts.run_task, train_fn, run, False) for run in pending]
         try:
+            futures = [pool.submit(interrupts.run_task, train_fn, run, False)
+                       for run in pending]
             for future in as_completed(futures):
                 log(f"trained {future.result()}")
-        except interrupts.Terminated:
-            # A SIGTERM reached this process only (Ctrl-C reaches the whole
-            # group): pass it on, so the workers checkpoint and stop.
+        except KeyboardInterrupt:
+            # Ctrl-C reaches the whole process group, a SIGTERM this process
+            # only: pass it on either way (a worker takes one interrupt), and
+            # withdraw the queued runs, so the workers checkpoint and stop.
             interrupts.interrupt_children()
             pool.shutdown(wait=True, cancel_futures=True)
             raise

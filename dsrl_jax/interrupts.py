@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 import signal
+import sys
 import threading
 import time
 
@@ -28,26 +29,40 @@ def interrupt_on_sigterm() -> None:
     signal.signal(signal.SIGTERM, _raise_terminated)
 
 
+def exit_code(exc: KeyboardInterrupt) -> int:
+    """130 for Ctrl-C, 143 for SIGTERM (the shells' 128 + signal number)."""
+    return 143 if isinstance(exc, Terminated) else 130
+
+
 def interrupt_children() -> None:
     """Send SIGINT to this process's live multiprocessing children."""
     import multiprocessing
 
     for child in multiprocessing.active_children():
         if child.pid is not None:
-            os.kill(child.pid, signal.SIGINT)
+            try:
+                os.kill(child.pid, signal.SIGINT)
+            except ProcessLookupError:  # exited since active_children()
+                pass
 
 
 _PARENT: list[int] = []  # set in a pool worker by stop_with_parent
+_INTERRUPTED = threading.Event()  # set in a pool worker after its first interrupt
 
 
 def stop_with_parent(parent_pid: int, poll_s: float = 1.0, grace_s: float = 60.0) -> None:
-    """Process-pool initializer: interrupt this worker once its parent is gone.
+    """Process-pool initializer: make interrupts reach this worker, and
+    interrupt it once its parent is gone.
 
-    SIGINT takes the runner's Ctrl-C path inside the task; ``run_task`` then
-    exits the worker, and if it is still alive ``grace_s`` later (a task not
-    wrapped in ``run_task``, blocked on the dead parent's queue), it exits.
+    A worker started from a background job of a non-interactive shell
+    inherits SIGINT as ignored, so the default handler is set again; SIGTERM
+    (a process-group kill, the pool's own clean-up) takes the same path.
+    ``run_task`` then exits the worker; if it is still alive ``grace_s`` after
+    its parent died (blocked in a compiled chunk), it exits hard.
     """
     _PARENT[:] = [parent_pid]
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    interrupt_on_sigterm()
 
     def watch():
         while os.getppid() == parent_pid:
@@ -60,12 +75,21 @@ def stop_with_parent(parent_pid: int, poll_s: float = 1.0, grace_s: float = 60.0
 
 
 def run_task(fn, *args):
-    """Call ``fn(*args)`` in a pool worker; if an interrupt arrives after the
-    parent died, exit once ``fn``'s own interrupt handling has run (there is
-    no one left to report to, and the pool would keep the worker waiting)."""
+    """Call ``fn(*args)`` in a pool worker, taking interrupts cleanly.
+
+    After a worker's first interrupt it runs no further task: the pool has
+    already handed it the next queued ones, which ``cancel_futures`` cannot
+    withdraw. If its parent is gone, it exits once ``fn``'s own interrupt
+    handling has run (nobody is left to report to).
+    """
+    if _INTERRUPTED.is_set():
+        raise KeyboardInterrupt("an earlier task in this worker was interrupted")
     try:
         return fn(*args)
     except KeyboardInterrupt:
+        _INTERRUPTED.set()
         if _PARENT and os.getppid() != _PARENT[0]:
+            sys.stdout.flush()
+            sys.stderr.flush()
             os._exit(130)
         raise

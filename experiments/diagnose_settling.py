@@ -12,8 +12,10 @@ protocol's worst adversarial direction d (as ``dsrl_jax.evaluate`` picks it)
 and replays the evaluation's 32 episodes under shifts s d for s a fraction of
 rho, for three times the horizon, with the shield told the true shifted mean
 (so the shield's estimate is not the cause). Per shift it reports the median
-distance to the goal and speed over the last 10% of the steps, and the
-success rate within the env's horizon.
+distance to the goal and speed over the last 10% of the steps (of the
+replay, beyond the training horizon: a policy that drifts away after reaching
+the goal shows a large distance there), and the success rate within the
+env's horizon.
 
 Run: .venv/bin/python -m experiments.diagnose_settling --env dubins2
 Writes results/diagnose_settling_<env>.json and a committed copy in docs/results/.
@@ -22,6 +24,7 @@ Writes results/diagnose_settling_<env>.json and a committed copy in docs/results
 from __future__ import annotations
 
 import argparse
+import json
 
 import jax
 import jax.numpy as jnp
@@ -29,6 +32,7 @@ import numpy as np
 
 from dsrl_jax import ddpg, load_policy, rollout
 from dsrl_jax import evaluate as ev
+from dsrl_jax.machine import describe
 from experiments.common import RESULTS, env_dir, write_json
 from experiments.make_table import COMMITTED
 
@@ -65,8 +69,14 @@ def _settle_fn(policy):
 def diagnose(env: str, modes=("nominal", "dsrl", "robust")) -> dict:
     keys = jax.random.split(jax.random.PRNGKey(1234), EPISODES)  # the evaluation's episodes
     out = {"env": env, "episodes": EPISODES, "horizons": HORIZONS, "modes": {}}
+    out["machine"] = describe()
     for mode in modes:
-        policy = load_policy(env_dir(env) / mode)
+        run_dir = env_dir(env) / mode
+        if not (run_dir / "summary.json").exists():
+            raise SystemExit(f"{run_dir} has no finished run (summary.json); "
+                             f"run `python -m dsrl_jax compare --env {env}` first")
+        policy = load_policy(run_dir)
+        out.setdefault("config", {})[mode] = json.loads(policy.config.to_json())
         rho = policy.env.config.shift_size
         center = jnp.asarray(policy.env.disturbance_mean, jnp.float32)
         worst = ev.evaluate(policy, "adversarial", episodes=EPISODES)

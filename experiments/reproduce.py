@@ -102,4 +102,9 @@ def main(argv=None) -> int:
 
 if __name__ == "__main__":
     interrupts.interrupt_on_sigterm()  # kill PID stops the workers too, as Ctrl-C does
-    raise SystemExit(main())
+    try:
+        code = main()
+    except KeyboardInterrupt as exc:
+        print("interrupted: finished runs and checkpoints are kept; run it again to continue")
+        code = interrupts.exit_code(exc)
+    raise SystemExit(code)

@@ -103,6 +103,12 @@ class EnvConfig:
 
     def __post_init__(self):
         n, m = self.state_size, self.action_size
+        # A switch must be a real bool: the CLI passes "false" (not a Python
+        # literal) through as a string, which would read as on.
+        for f in dataclasses.fields(self):
+            if f.type in (bool, "bool") and not isinstance(getattr(self, f.name), bool):
+                raise ValueError(f"{f.name} must be True or False, got "
+                                 f"{getattr(self, f.name)!r}")
         if not (math.isfinite(self.dt) and self.dt > 0):
             raise ValueError(f"dt must be a positive finite number, got {self.dt}")
         if int(self.horizon) != self.horizon or self.horizon < 1:
