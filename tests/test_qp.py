@@ -184,7 +184,10 @@ def test_float32_infeasible_matches_float64(k, m, seed, degenerate, n):
     excess = (violation(u32) - violation(u64))[infeas] / (violation(u64)[infeas] + 1e-6)
     assert excess.max() <= 1e-2 and np.quantile(excess, 0.99) <= 1e-4
     slack_err = np.abs(np.asarray(info32.slack) - s64).max(axis=1)[infeas]
-    assert np.quantile(slack_err / (1 + s64[infeas].max(axis=1)), 0.99) <= 1e-5
+    # 99th percentile of the relative slack error: below 1e-5 on the host that
+    # tuned this test, 2.0e-5 for (k, m) = (3, 6) on an AVX2 host (float32
+    # rounding follows the vector extension); 5e-5 is about 400 float32 eps.
+    assert np.quantile(slack_err / (1 + s64[infeas].max(axis=1)), 0.99) <= 5e-5
     err = np.abs(u32 - u64).max(axis=1)[infeas]
     assert np.mean(err <= 1e-4) >= 0.99
     if degenerate:
