@@ -61,11 +61,17 @@ def _episode_metrics(env, policy_fn, omega_hat, params, x0, w):
             "return": jnp.sum(traj.rewards)}
 
 
-def _episode_fn(policy):
-    """A jitted ``(learner, omega_hat, shifts, keys) -> metrics``, cached per policy."""
-    cached = getattr(policy, "_eval_episode_fn", None)
-    if cached is not None:
-        return cached
+def _episode_fn(policy, metrics=_episode_metrics):
+    """A jitted ``(learner, omega_hat, shifts, keys) -> metrics``, cached per
+    policy and metrics function.
+
+    ``metrics(env, policy_fn, omega_hat, params, x0, w)`` measures one episode
+    from its initial state and disturbance (default: violation, min h, success
+    and return); the episodes are those of the evaluation for the same keys.
+    """
+    cache = policy.__dict__.setdefault("_eval_episode_fns", {})
+    if metrics in cache:
+        return cache[metrics]
     from dsrl_jax import ddpg
 
     env = policy.env
@@ -73,11 +79,10 @@ def _episode_fn(policy):
     def one(learner, omega_hat, shift, k):
         policy_fn = lambda obs: ddpg.act(learner, policy.config.ddpg, obs)  # noqa: E731
         s0 = env.reset(k)
-        return _episode_metrics(env, policy_fn, omega_hat, policy.shield_params,
-                                s0.pipeline_state, s0.info["disturbance"] + shift)
+        return metrics(env, policy_fn, omega_hat, policy.shield_params,
+                       s0.pipeline_state, s0.info["disturbance"] + shift)
 
-    fn = jax.jit(jax.vmap(one, in_axes=(None, None, 0, 0)))
-    policy._eval_episode_fn = fn
+    cache[metrics] = fn = jax.jit(jax.vmap(one, in_axes=(None, None, 0, 0)))
     return fn
 
 

@@ -1,13 +1,16 @@
-"""Shared paths and the cached per-env comparison every figure reads."""
+"""Shared paths, the cached per-env comparison every figure reads, and the
+writer that the diagnosis scripts share."""
 
 from __future__ import annotations
 
+import argparse
 import json
 from pathlib import Path
 
 from dsrl_jax import compare, configs
 
 RESULTS = Path("results")
+COMMITTED = Path("docs/results")  # what the README cites; results/ is not committed
 # The paper's three systems and quad2, the double-integrator quad (beyond the paper).
 ENVS = ("dubins1", "dubins2", "quad", "quad2")
 SEEDS = 5
@@ -45,3 +48,19 @@ def write_json(path: Path, data) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(data, indent=2))
     return path
+
+
+def write_result(name: str, data) -> Path:
+    """``results/<name>.json`` and its committed copy ``docs/results/<name>.json``."""
+    write_json(RESULTS / f"{name}.json", data)
+    return write_json(COMMITTED / f"{name}.json", data)
+
+
+def env_argument(doc: str, default: str, argv=None, **extra) -> argparse.Namespace:
+    """The ``--env`` command line of a diagnosis script; ``extra`` adds integer
+    options with their defaults (``episodes=32`` gives ``--episodes``)."""
+    parser = argparse.ArgumentParser(description=doc.splitlines()[0])
+    parser.add_argument("--env", default=default, choices=ENVS)
+    for name, value in extra.items():
+        parser.add_argument(f"--{name}", type=int, default=value)
+    return parser.parse_args(argv)

@@ -17,16 +17,13 @@ Writes results/diagnose_direction_<env>.json and a committed copy in docs/result
 
 from __future__ import annotations
 
-import argparse
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from dsrl_jax import evaluate as ev
 from dsrl_jax import load_policy
-from experiments.common import RESULTS, env_dir, write_json
-from experiments.make_table import COMMITTED
+from experiments.common import env_argument, env_dir, write_result
 
 EPISODES = 32
 
@@ -57,12 +54,9 @@ def diagnose(env: str) -> dict:
               f" with the true shifted mean {row['true_mean']['violation_rate']:.0%}, with the "
               f"prior mean {row['prior_mean']['violation_rate']:.0%}", flush=True)
     result = {"env": env, "rho": rho, "episodes": EPISODES, "seeds": rows}
-    write_json(RESULTS / f"diagnose_direction_{env}.json", result)
-    write_json(COMMITTED / f"diagnose_direction_{env}.json", result)
+    write_result(f"diagnose_direction_{env}", result)
     return result
 
 
 if __name__ == "__main__":
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--env", default="quad")
-    diagnose(p.parse_args().env)
+    diagnose(env_argument(__doc__, "quad").env)

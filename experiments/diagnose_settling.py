@@ -23,18 +23,16 @@ Writes results/diagnose_settling_<env>.json and a committed copy in docs/results
 
 from __future__ import annotations
 
-import argparse
 import json
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dsrl_jax import ddpg, load_policy, rollout
 from dsrl_jax import evaluate as ev
+from dsrl_jax import load_policy, rollout
 from dsrl_jax.machine import describe
-from experiments.common import RESULTS, env_dir, write_json
-from experiments.make_table import COMMITTED
+from experiments.common import env_argument, env_dir, write_result
 
 EPISODES = 32
 FRACTIONS = (0.0, 0.25, 0.5, 0.75, 1.0)
@@ -54,16 +52,10 @@ def settle(env, policy_fn, omega_hat, params, x0, w, steps: int) -> dict:
             "violation": jnp.min(traj.barriers) < 0}
 
 
-def _settle_fn(policy):
-    env = policy.env
-
-    def one(learner, omega_hat, shift, key):
-        policy_fn = lambda obs: ddpg.act(learner, policy.config.ddpg, obs)  # noqa: E731
-        s0 = env.reset(key)
-        return settle(env, policy_fn, omega_hat, policy.shield_params, s0.pipeline_state,
-                      s0.info["disturbance"] + shift, HORIZONS * env.horizon)
-
-    return jax.jit(jax.vmap(one, in_axes=(None, None, 0, 0)))
+def settle_replay(env, policy_fn, omega_hat, params, x0, w) -> dict:
+    """``settle`` for ``HORIZONS`` env horizons: the per-episode metrics that
+    ``evaluate._episode_fn`` maps over the evaluation's episodes."""
+    return settle(env, policy_fn, omega_hat, params, x0, w, HORIZONS * env.horizon)
 
 
 def diagnose(env: str, modes=("nominal", "dsrl", "robust")) -> dict:
@@ -80,7 +72,7 @@ def diagnose(env: str, modes=("nominal", "dsrl", "robust")) -> dict:
         rho = policy.env.config.shift_size
         center = jnp.asarray(policy.env.disturbance_mean, jnp.float32)
         worst = ev.evaluate(policy, "adversarial", episodes=EPISODES)
-        fn, rows = _settle_fn(policy), []
+        fn, rows = ev._episode_fn(policy, settle_replay), []
         for entry in worst["per_seed"]:
             seed, d = entry["seed"], jnp.asarray(entry["direction"], jnp.float32)
             row = {"seed": seed, "direction": entry["direction"], "shifts": []}
@@ -100,12 +92,9 @@ def diagnose(env: str, modes=("nominal", "dsrl", "robust")) -> dict:
         out["rho"] = rho
         out["goal_tolerance"] = policy.env.config.goal_tolerance
         out["modes"][mode] = rows
-    write_json(RESULTS / f"diagnose_settling_{env}.json", out)
-    write_json(COMMITTED / f"diagnose_settling_{env}.json", out)
+    write_result(f"diagnose_settling_{env}", out)
     return out
 
 
 if __name__ == "__main__":
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--env", default="dubins2")
-    diagnose(p.parse_args().env)
+    diagnose(env_argument(__doc__, "dubins2").env)

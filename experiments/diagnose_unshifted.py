@@ -13,16 +13,13 @@ Writes results/diagnose_unshifted_<env>.json and a committed copy in docs/result
 
 from __future__ import annotations
 
-import argparse
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from dsrl_jax import ddpg, load_policy
 from dsrl_jax import rollout as ro
-from experiments.common import RESULTS, env_dir, write_json
-from experiments.make_table import COMMITTED
+from experiments.common import env_argument, env_dir, write_result
 
 
 def replay(policy, seed: int, omega_hat, episodes: int) -> dict:
@@ -41,10 +38,7 @@ def replay(policy, seed: int, omega_hat, episodes: int) -> dict:
 
 
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--env", default="quad2")
-    parser.add_argument("--episodes", type=int, default=32)
-    args = parser.parse_args(argv)
+    args = env_argument(__doc__, "quad2", argv, episodes=32)
     policy = load_policy(env_dir(args.env) / "dsrl")
     mean = policy.env.disturbance_mean
     seeds = []
@@ -63,8 +57,7 @@ def main(argv=None) -> None:
               f"{row['prior_mean']['violation_rate']:.2f} with the prior mean "
               f"(min h {row['learned_omega']['min_h']:.3f} / {row['prior_mean']['min_h']:.3f})")
     payload = {"env": args.env, "episodes": args.episodes, "seeds": seeds}
-    write_json(RESULTS / f"diagnose_unshifted_{args.env}.json", payload)
-    write_json(COMMITTED / f"diagnose_unshifted_{args.env}.json", payload)
+    write_result(f"diagnose_unshifted_{args.env}", payload)
 
 
 if __name__ == "__main__":

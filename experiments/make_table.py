@@ -16,14 +16,13 @@ import sys
 from pathlib import Path
 
 from dsrl_jax.compare import table_rows
-from experiments.common import ENVS, RESULTS, env_dir
+from experiments.common import COMMITTED, ENVS, RESULTS, env_dir
 
 START, END = "<!-- results-table:start -->", "<!-- results-table:end -->"
 # The last reproduce's wall time: a measurement of one run, not derived from the
 # comparisons, so it lives outside the checked table block.
 TIME_START, TIME_END = "<!-- reproduce-time:start -->", "<!-- reproduce-time:end -->"
 README = Path("README.md")
-COMMITTED = Path("docs/results")
 
 
 def _rate(res, mode, shift, name="violation_rate") -> float | None:

@@ -27,8 +27,7 @@ import numpy as np
 from dsrl_jax import configs
 from dsrl_jax import rollout as ro
 from dsrl_jax import shield as shield_lib
-from experiments.common import ENVS, RESULTS, write_json
-from experiments.make_table import COMMITTED
+from experiments.common import ENVS, write_result
 
 
 def penetration(env, states: jax.Array) -> jax.Array:
@@ -132,8 +131,7 @@ def main(argv=None) -> None:
                   f"{r['infeasible_episodes']:10.3f} {r['worst_h']:9.4f} "
                   f"{r['worst_penetration_m']:9.4f}", flush=True)
     payload = {"results": results}
-    write_json(RESULTS / "nominal_stress.json", payload)
-    write_json(COMMITTED / "nominal_stress.json", payload)
+    write_result("nominal_stress", payload)
 
 
 if __name__ == "__main__":

@@ -24,8 +24,7 @@ import numpy as np
 from dsrl_jax import envs
 from dsrl_jax import rollout as ro
 from dsrl_jax import shield as shield_lib
-from experiments.common import RESULTS, write_json
-from experiments.make_table import COMMITTED
+from experiments.common import write_result
 
 DEFAULT_GAINS = ("1,1", "0.5,0.5", "0.5,2", "0.25,1", "0.1,1")
 
@@ -102,8 +101,7 @@ def main(argv=None) -> None:
             print(f"{k1:5.2f} {k2:5.2f} {lookahead:5.2f} {out['infeasible_episodes']:11.3f} "
                   f"{out['violating_episodes']:9.3f} {out['worst_h']:8.3f}", flush=True)
     payload = {"apex_depth": args.apex_depth, "results": results}
-    write_json(RESULTS / "quad2_feasibility.json", payload)
-    write_json(COMMITTED / "quad2_feasibility.json", payload)
+    write_result("quad2_feasibility", payload)
 
 
 if __name__ == "__main__":

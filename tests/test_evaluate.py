@@ -2,6 +2,7 @@
 
 import json
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -57,8 +58,6 @@ def test_evaluate_writes_json_for_every_shift(trained_run):
 def test_adversarial_picks_the_worst_direction(trained_run):
     pol = load_policy(trained_run)
     res = evaluate.evaluate(pol, "adversarial", episodes=3)
-    import jax
-
     key = jax.random.PRNGKey(1234)
     dirs = evaluate.shift_directions(3, pol.env.config.shift_dims, 16)
     keys = jax.random.split(key, 3)
@@ -70,6 +69,29 @@ def test_adversarial_picks_the_worst_direction(trained_run):
     np.testing.assert_allclose(res["per_seed"][0]["direction"], np.asarray(dirs[worst]),
                                atol=1e-6)
     assert res["per_seed"][0]["min_h"] == pytest.approx(-scores[worst][1], rel=1e-5)
+
+
+def test_episode_fn_replays_the_evaluation_episodes_with_other_metrics(trained_run):
+    """A diagnosis (here diagnose_settling's `settle`) measures the evaluation's
+    own episodes: over one horizon its success and violation equal evaluate's."""
+    from experiments.diagnose_settling import settle
+
+    pol = load_policy(trained_run)
+    keys = jax.random.split(jax.random.PRNGKey(3), 5)
+    shifts = jnp.tile(0.2 * pol.env.config.shift_size * jnp.ones(3), (5, 1))
+
+    def one_horizon(env, policy_fn, omega_hat, params, x0, w):
+        return settle(env, policy_fn, omega_hat, params, x0, w, env.horizon)
+
+    default = evaluate._episode_fn(pol)
+    assert evaluate._episode_fn(pol) is default  # cached per metrics function
+    fn = evaluate._episode_fn(pol, one_horizon)
+    assert fn is not default and evaluate._episode_fn(pol, one_horizon) is fn
+    ours = jax.device_get(fn(pol.learner(1), pol.omega[1], shifts, keys))
+    theirs = jax.device_get(evaluate._rollouts(pol, 1, shifts, keys))
+    np.testing.assert_array_equal(ours["success"], theirs["success"])
+    np.testing.assert_array_equal(ours["violation"], theirs["violation"])
+    assert set(ours) == {"success", "violation", "tail_distance", "tail_speed"}
 
 
 def test_evaluate_bad_input(trained_run, tmp_path, capsys):
