@@ -11,6 +11,7 @@ from typing import NamedTuple
 
 from dsrl_jax import evaluate, interrupts, runner
 from dsrl_jax.configs import LEGACY_DDPG_FIELDS, LEGACY_ENV_FIELDS, Config
+from dsrl_jax.machine import describe
 from dsrl_jax.policy import load_policy
 from dsrl_jax.shield import MODES
 
@@ -101,7 +102,8 @@ def compare(config: Config, out_dir, seeds: int = 5, modes=MODES, episodes_eval:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     results = {"env": config.env, "seeds": seeds, "episodes": config.episodes,
-               "rho": config.env_config.shift_size, "config": same_form(config), "modes": {}}
+               "rho": config.env_config.shift_size, "config": same_form(config),
+               "machine": describe(), "modes": {}}
     train_all(pending_trainings(config, out_dir, seeds, modes, force, log), jobs, progress, log)
     for mode in modes:
         run_dir = out_dir / mode

@@ -22,6 +22,7 @@ from flax import serialization
 
 from dsrl_jax import train
 from dsrl_jax.configs import Config
+from dsrl_jax.machine import describe
 
 CHECKPOINT = "checkpoint"
 
@@ -264,6 +265,8 @@ def summarise(run_dir, config: Config, seeds: int, compile_seconds: float,
         "eval_min_h": [min(r["eval_min_h"] for r in rs) for rs in by_seed],
     }
     out["steps_per_s"] = float(rows[-1]["steps_per_s"])
+    # Per-seed results hold on one host only (see dsrl_jax.machine).
+    out["machine"] = describe()
     out["compile_seconds"] = compile_seconds
     out["train_seconds"] = train_seconds
     n = config.make_env().state_size

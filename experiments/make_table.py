@@ -60,11 +60,22 @@ def claims(res) -> str:
     )
 
 
+def hosts(res) -> str:
+    """Where one comparison was trained: the hosts its modes' summaries record
+    (per-seed results repeat bit for bit on one host only)."""
+    trained = {m.get("train", {}).get("machine") for m in res["modes"].values()}
+    if None not in trained:
+        return f"`{res['env']}`: trained on {'; '.join(sorted(trained))}"
+    if "machine" in res:  # runs trained before summaries recorded it, evaluated here
+        return f"`{res['env']}`: evaluated on {res['machine']} (training host not recorded)"
+    return f"`{res['env']}`: trained on a host it does not record (before session 7)"
+
+
 def table(envs=ENVS, root: Path | None = None) -> str:
     """The block's body from ``results/<env>/comparison.json`` (or ``root/<env>.json``)."""
     lines = ["| env | shield | shift | violation rate | min h | success rate | return |",
              "|---|---|---|---|---|---|---|"]
-    notes, checks = [], []
+    notes, checks, where = [], [], []
     for env in envs:
         path = env_dir(env) / "comparison.json" if root is None else root / f"{env}.json"
         if not path.exists():
@@ -74,8 +85,10 @@ def table(envs=ENVS, root: Path | None = None) -> str:
                      f"ρ = {res['rho']:g}")
         lines += table_rows(res, prefix=f"{env} | ")
         checks.append(claims(res))
+        where.append(hosts(res))
     header = ("Mean ± std over seeds; min h is the lowest barrier value over all evaluation "
-              "episodes (negative = violated). " + "; ".join(notes) + ".")
+              "episodes (negative = violated). " + "; ".join(notes) + ". "
+              + "; ".join(where) + ".")
     return (header + "\n\n" + "\n".join(checks) + "\n\n" + "\n".join(lines) + "\n")
 
 

@@ -186,3 +186,27 @@ def test_machine_line_names_the_vector_extension():
     assert machine.vector_extension({"sse2"}) is None
     line = machine.describe()
     assert "cores, Python" in line and "jax" in line
+
+
+def test_landscape_diagnosis_scans_the_loss_and_evaluates_both_omegas(trained_run, monkeypatch,
+                                                                        tmp_path):
+    """experiments.diagnose_landscape: its best candidate is the scan's maximum,
+    and its evaluation with the learned omega is the protocol's own."""
+    from experiments import diagnose_landscape as dl
+
+    monkeypatch.setattr(dl, "env_dir", lambda env: trained_run.parent)
+    monkeypatch.setattr(dl, "write_result", lambda name, data: tmp_path / name)
+    res = dl.diagnose("dubins1")
+    pol = load_policy(trained_run)
+    own = evaluate.evaluate(pol, "adversarial", episodes=dl.EPISODES)
+    for row, entry in zip(res["seeds"], own["per_seed"], strict=True):
+        center = jnp.asarray(pol.env.disturbance_mean, jnp.float32)
+        cands = center + pol.config.ball_radius * evaluate.shift_directions(3, (0, 1, 2), 64)
+        values = dl.loss_on_the_sphere(pol, row["seed"], cands)
+        assert row["best_loss"] == pytest.approx(float(values.max()), rel=1e-6)
+        assert row["candidates_above_learned"] == int(np.sum(values > row["learned_loss"]))
+        assert row["adversarial_with_learned"]["violation_rate"] == entry["violation_rate"]
+        assert row["adversarial_with_learned"]["min_h"] == pytest.approx(entry["min_h"])
+    # The substituted policy leaves the loaded one alone.
+    other = dl.with_omega(pol, jnp.zeros_like(pol.omega))
+    assert float(jnp.abs(pol.omega).sum()) > 0 and float(jnp.abs(other.omega).sum()) == 0

@@ -58,6 +58,21 @@ def test_claims_line_reads_the_targets_from_the_numbers():
     assert bad.count("**not met**") == 2 and "24 points more" in bad  # robust is still met
 
 
+def test_table_names_the_host_each_comparison_was_trained_on():
+    def res(*machines):
+        modes = {f"m{i}": {"train": {} if m is None else {"machine": m}}
+                 for i, m in enumerate(machines)}
+        return {"env": "quad", "modes": modes}
+
+    assert make_table.hosts(res("A (AVX2)", "A (AVX2)")) == "`quad`: trained on A (AVX2)"
+    assert make_table.hosts(res("A (AVX2)", "B (AVX-512)")) == \
+        "`quad`: trained on A (AVX2); B (AVX-512)"
+    assert "does not record" in make_table.hosts(res("A (AVX2)", None))
+    evaluated = {**res("A (AVX2)", None), "machine": "C (AVX2)"}
+    assert make_table.hosts(evaluated) == \
+        "`quad`: evaluated on C (AVX2) (training host not recorded)"
+
+
 def test_readme_table_matches_the_committed_comparisons():
     """CI's staleness check: the README block is what docs/results/*.json give."""
     root = Path(__file__).resolve().parents[1]

@@ -265,3 +265,7 @@ def test_summary_counts_violations_over_the_whole_run(tmp_path):
     assert whole["train_min_h"] == [0.5, -0.25]
     assert whole["eval_min_h"] == [-0.125, 0.5]
     assert summary["train_violation_steps_total"] == 6.0
+    # Per-seed numbers repeat on one host only, so the summary names it.
+    from dsrl_jax.machine import describe
+
+    assert summary["machine"] == describe()

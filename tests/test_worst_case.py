@@ -73,6 +73,15 @@ def test_learned_omega_maximises_loss_over_the_ball(tmp_path):
     assert np.linalg.norm(n_bar) > 0, "the shield was never active"
     angle = evaluate.direction_angle(np.asarray(omega - centre)[:2], n_bar)
     # 30 degrees is issue 5's bound, met on the host that wrote this test; an
-    # AVX2 host (session 6) gave 41.7 degrees for the same run (the maximiser
-    # check above passed there).
+    # AVX2 host (sessions 6 and 7) gives 41.7 degrees for the same run, where
+    # the best ring candidate itself lies 24.5 degrees from this normal: the
+    # multipliers only approximate the chain rule's weights (next check).
     assert angle <= 45.0, angle
+
+    # The chain rule exactly: a maximiser on the sphere has grad L along
+    # omega - centre (the KKT condition of max L s.t. |omega - c| <= rho, with
+    # a nonnegative multiplier). 5.2 degrees on the AVX2 host; omega tracks a
+    # policy that keeps changing, so it is not exactly stationary.
+    grad = np.asarray(jax.grad(lambda om: loss(om[None])[0])(omega))
+    assert grad @ np.asarray(omega - centre) > 0
+    assert evaluate.direction_angle(np.asarray(omega - centre), grad) <= 15.0
