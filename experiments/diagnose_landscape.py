@@ -9,6 +9,7 @@ seed's final policy, on 32 fixed initial states and prior draws, and reports
 
 - ``L`` at the learned omega, the best candidate and its direction, the angle
   between the two;
+- what the loss's rollouts do with each (final goal distance, crossings);
 - the adversarial evaluation (DESIGN.md section 5, its 32 episodes, the worst
   of 16 directions) with the shield's omega set to the learned one and to the
   best candidate: what the method would give if the ascent found the global
@@ -30,7 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dsrl_jax import ddpg, load_policy, train
+from dsrl_jax import ddpg, load_policy, rollout, train
 from dsrl_jax import evaluate as ev
 from dsrl_jax.machine import describe
 from experiments.common import env_argument, env_dir, write_result
@@ -40,20 +41,46 @@ SAMPLES = 32  # initial states and prior draws per loss evaluation
 EPISODES = 32  # adversarial evaluation episodes per direction
 
 
+def _draws(env, key=None):
+    """The loss's initial states and prior draws, common to every omega."""
+    key = jax.random.PRNGKey(5) if key is None else key
+    k_x, k_w = jax.random.split(key)
+    return (jax.vmap(env.sample_initial_state)(jax.random.split(k_x, SAMPLES)),
+            jax.vmap(env.sample_disturbance)(jax.random.split(k_w, SAMPLES)))
+
+
+def _policy_fn(policy, seed: int):
+    learner = policy.learner(seed)
+    return lambda obs: ddpg.act(learner, policy.config.ddpg, obs)
+
+
 def loss_on_the_sphere(policy, seed: int, omegas: jax.Array, key=None) -> np.ndarray:
     """``L(omega)`` (len(omegas),) for the seed's final policy on common draws."""
     env, cfg = policy.env, policy.config
-    key = jax.random.PRNGKey(5) if key is None else key
-    k_x, k_w = jax.random.split(key)
-    x0s = jax.vmap(env.sample_initial_state)(jax.random.split(k_x, SAMPLES))
-    w0s = jax.vmap(env.sample_disturbance)(jax.random.split(k_w, SAMPLES))
-    learner = policy.learner(seed)
+    x0s, w0s = _draws(env, key)
+    policy_fn = _policy_fn(policy, seed)
 
     def loss(omega):
-        return train.omega_loss(env, lambda obs: ddpg.act(learner, cfg.ddpg, obs),
-                                policy.shield_params, cfg.ddpg.gamma, omega, x0s, w0s)
+        return train.omega_loss(env, policy_fn, policy.shield_params, cfg.ddpg.gamma, omega,
+                                x0s, w0s)
 
     return np.asarray(jax.jit(jax.vmap(loss))(omegas))
+
+
+def loss_rollouts(policy, seed: int, omega: jax.Array, key=None) -> dict:
+    """What the loss's rollouts do with ``omega`` in the shield (the plant keeps
+    the prior draws): the mean final goal distance and the fraction that cross
+    h = 0, i.e. how the loss gets large."""
+    env = policy.env
+    x0s, w0s = _draws(env, key)
+    policy_fn = _policy_fn(policy, seed)
+
+    def one(x0, w0):
+        traj = rollout.rollout(env, policy_fn, x0, w0, omega, policy.shield_params)
+        return env.goal_distance(traj.states[-1]), jnp.min(traj.barriers) < 0
+
+    dist, crossed = jax.device_get(jax.jit(jax.vmap(one))(x0s, w0s))
+    return {"final_goal_distance": float(np.mean(dist)), "crossing_rate": float(np.mean(crossed))}
 
 
 def with_omega(policy, omega: jax.Array):
@@ -81,6 +108,8 @@ def diagnose(env_name: str) -> dict:
             "learned_loss": float(values[0]), "best_omega": np.asarray(candidates[i]).tolist(),
             "best_loss": float(values[1 + i]),
             "candidates_above_learned": int(np.sum(values[1:] > values[0])),
+            "loss_rollouts_with_learned": loss_rollouts(policy, seed, learned),
+            "loss_rollouts_with_best": loss_rollouts(policy, seed, candidates[i]),
             "angle_deg": ev.direction_angle(np.asarray(learned - center),
                                             np.asarray(candidates[i] - center))})
     at = {"learned": policy, "best": with_omega(policy, jnp.stack(best_omegas))}
@@ -95,7 +124,10 @@ def diagnose(env_name: str) -> dict:
               f"of {CANDIDATES} ({np.round(r['best_omega'], 3).tolist()}, "
               f"{r['angle_deg']:.0f} deg away); worst-shift violations "
               f"{r['adversarial_with_learned']['violation_rate']:.0%} with the learned omega, "
-              f"{r['adversarial_with_best']['violation_rate']:.0%} with the best", flush=True)
+              f"{r['adversarial_with_best']['violation_rate']:.0%} with the best; the loss's "
+              f"rollouts end {r['loss_rollouts_with_learned']['final_goal_distance']:.2f} / "
+              f"{r['loss_rollouts_with_best']['final_goal_distance']:.2f} m from the goal",
+              flush=True)
     result = {"env": env_name, "candidates": CANDIDATES, "loss_samples": SAMPLES,
               "episodes": EPISODES, "ball_radius": radius, "rho": env.config.shift_size,
               "machine": describe(), "seeds": rows}
