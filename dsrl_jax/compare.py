@@ -45,7 +45,7 @@ def pending_trainings(config: Config, out_dir, seeds: int = 5, modes=MODES,
         if stale:
             log(f"[{mode}] {run_dir} was trained with another config: retraining")
         if force or stale or not (run_dir / "summary.json").exists():
-            resume = (run_dir / "checkpoint").exists() and not (force or stale)
+            resume = not (force or stale) and runner.recover_checkpoint(run_dir)
             log(f"[{mode}] training {seeds} seeds x {config.episodes} episodes -> {run_dir}")
             pending.append(PendingRun(None if resume else mode_config, run_dir, seeds, resume,
                                       force or stale))

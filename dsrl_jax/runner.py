@@ -50,24 +50,51 @@ def _shard_over_seeds(tree, seeds: int):
     return jax.device_put(tree, sharding)
 
 
+def _complete(ckpt: Path) -> bool:
+    """A checkpoint folder whose writing finished (meta.json is written last)."""
+    return (ckpt / "state.msgpack").exists() and (ckpt / "meta.json").exists()
+
+
 def _save_checkpoint(run_dir: Path, state, episodes_done: int, elapsed: float) -> None:
-    tmp = run_dir / (CHECKPOINT + ".tmp")
+    tmp, final, old = (run_dir / (CHECKPOINT + suffix) for suffix in (".tmp", "", ".old"))
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir()
     (tmp / "state.msgpack").write_bytes(serialization.to_bytes(jax.device_get(state)))
     (tmp / "meta.json").write_text(json.dumps({"episodes_done": episodes_done,
                                                "train_seconds": elapsed}))
-    final = run_dir / CHECKPOINT
+    # Two renames, no deletion in between: at every instant a complete
+    # checkpoint exists under one of the three names (recover_checkpoint).
+    if old.exists():
+        shutil.rmtree(old)
     if final.exists():
-        shutil.rmtree(final)
-    os.replace(tmp, final)  # atomic: a crash leaves the old or the new checkpoint
+        os.replace(final, old)
+    os.replace(tmp, final)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def recover_checkpoint(run_dir) -> bool:
+    """Whether ``run_dir`` holds a checkpoint, restoring it first if a save was
+    cut between its renames (the newer complete one wins: ``.tmp`` is the
+    state after the chunk whose metrics were already appended)."""
+    run_dir = Path(run_dir)
+    final = run_dir / CHECKPOINT
+    if _complete(final):
+        return True
+    for name in (CHECKPOINT + ".tmp", CHECKPOINT + ".old"):
+        candidate = run_dir / name
+        if _complete(candidate):
+            if final.exists():
+                shutil.rmtree(final)
+            os.replace(candidate, final)
+            return True
+    return False
 
 
 def load_checkpoint(run_dir: Path, template):
     """The saved state (shaped like ``template``) and its metadata."""
     ckpt = Path(run_dir) / CHECKPOINT
-    if not (ckpt / "state.msgpack").exists():
+    if not recover_checkpoint(run_dir):
         raise RunError(f"{run_dir} has no checkpoint ({ckpt}/state.msgpack is missing)")
     state = serialization.from_bytes(template, (ckpt / "state.msgpack").read_bytes())
     meta = json.loads((ckpt / "meta.json").read_text())
@@ -101,7 +128,7 @@ def _prepare_folder(run_dir: Path, config: Config, resume: bool, force: bool) ->
         if not (run_dir / "config.json").exists():
             raise RunError(f"cannot resume: {run_dir} is not a run folder (no config.json)")
         saved = Config.from_dict(json.loads((run_dir / "config.json").read_text()))
-        if not (run_dir / CHECKPOINT / "state.msgpack").exists():
+        if not recover_checkpoint(run_dir):
             raise RunError(f"cannot resume: {run_dir} has no checkpoint")
         return saved
     if run_dir.exists() and any(run_dir.iterdir()):
@@ -221,17 +248,26 @@ def _append_metrics(run_dir: Path, rows) -> None:
 
 
 def _truncate_metrics(run_dir: Path, episodes_done: int) -> None:
-    """Drop rows past the checkpoint (written by a chunk that was not saved)."""
+    """Drop rows past the checkpoint (written by a chunk that was not saved)
+    and a last line cut short by a crash; rewritten atomically, so an
+    interrupt here leaves the old file, not an empty one."""
     path = run_dir / "metrics.csv"
     if not path.exists():
         return
-    with open(path) as fh:
-        rows = list(csv.DictReader(fh))
-    keep = [r for r in rows if int(float(r["episode"])) < episodes_done]
-    with open(path, "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=list(rows[0]) if rows else [])
+    with open(path, newline="") as fh:
+        reader = csv.DictReader(fh)
+        fields, rows = reader.fieldnames or [], list(reader)
+
+    def whole(row) -> bool:
+        return None not in row and all(row.get(f) not in (None, "") for f in fields)
+
+    keep = [r for r in rows if whole(r) and int(float(r["episode"])) < episodes_done]
+    tmp = path.with_suffix(".csv.tmp")
+    with open(tmp, "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=fields)
         writer.writeheader()
         writer.writerows(keep)
+    os.replace(tmp, path)
 
 
 def summarise(run_dir, config: Config, seeds: int, compile_seconds: float,

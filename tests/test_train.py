@@ -7,6 +7,7 @@ import os
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -160,6 +161,55 @@ def test_resume_reproduces_uninterrupted_run(tmp_path, monkeypatch):
     assert [[r[c] for c in cols] for r in ra] == [[r[c] for c in cols] for r in rb]
     for name in ("config.json", "summary.json", "learning_curve.png", "metrics.csv"):
         assert (cut / name).exists()
+
+
+def test_a_save_cut_between_its_renames_resumes_from_the_newer_checkpoint(tmp_path,
+                                                                          monkeypatch):
+    """An interrupt after the old checkpoint is moved aside and before the new
+    one takes its name leaves no ``checkpoint``; resuming restores the new one
+    (its chunk's metrics are already written) and ends where an uninterrupted
+    run ends."""
+    cfg = tiny(episodes=6)
+    full = tmp_path / "full"
+    runner.run(cfg, full, seeds=2, progress=False)
+
+    cut = tmp_path / "cut"
+    real_replace = runner.os.replace
+    calls = []
+
+    def replace_then_interrupt(src, dst):
+        if Path(src).name == "checkpoint.tmp":
+            calls.append(src)
+            if len(calls) == 2:  # the second save, after checkpoint -> checkpoint.old
+                raise KeyboardInterrupt
+        return real_replace(src, dst)
+
+    monkeypatch.setattr(runner.os, "replace", replace_then_interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        runner.run(cfg, cut, seeds=2, progress=False, log=lambda *_: None)
+    monkeypatch.setattr(runner.os, "replace", real_replace)
+    assert not (cut / "checkpoint").exists()
+    assert (cut / "checkpoint.tmp" / "meta.json").exists() and (cut / "checkpoint.old").exists()
+    with pytest.raises(runner.RunError, match="exists"):  # not silently overwritten
+        runner.run(cfg, cut, seeds=2, progress=False)
+    runner.run(None, cut, resume=True, progress=False)
+    assert (full / "checkpoint" / "state.msgpack").read_bytes() == \
+        (cut / "checkpoint" / "state.msgpack").read_bytes()
+    assert not (cut / "checkpoint.tmp").exists() and not (cut / "checkpoint.old").exists()
+    cols = list(runner.METRIC_COLUMNS)
+    assert [[r[c] for c in cols] for r in runner.read_metrics(full)] == \
+        [[r[c] for c in cols] for r in runner.read_metrics(cut)]
+
+
+def test_truncated_metrics_drop_a_line_cut_short_and_the_unsaved_chunk(tmp_path):
+    header = "episode,seed,return,steps_per_s"
+    lines = [header, "0,0,-1.5,10.0", "0,1,-2.5,10.0", "1,0,-1.0,10.0", "1,1,-2.0,10.0",
+             "2,0,-0.5,10.0", "1"]  # episode 2 was not checkpointed; "1" is a cut line
+    (tmp_path / "metrics.csv").write_text("\n".join(lines))
+    runner._truncate_metrics(tmp_path, episodes_done=2)
+    rows = runner.read_metrics(tmp_path)
+    assert [(r["episode"], r["seed"]) for r in rows] == [(0, 0), (0, 1), (1, 0), (1, 1)]
+    assert not (tmp_path / "metrics.csv.tmp").exists()
 
 
 def test_existing_folder_refused_unless_forced(tmp_path):
