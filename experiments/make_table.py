@@ -126,8 +126,12 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser()
     p.add_argument("--check", action="store_true")
     args = p.parse_args(argv)
-    body = table()
     readme = README.read_text()
+    if args.check and not tabled_envs():
+        # A fresh clone has no results/: check against the committed copies.
+        body = table(root=COMMITTED)
+    else:
+        body = table()
     if args.check:
         if replace_block(readme, body) != readme:
             print("README results table is stale: run `python -m experiments.make_table`",

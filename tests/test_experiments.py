@@ -41,6 +41,22 @@ def test_table_is_generated_and_stale_check_fails(tmp_path, monkeypatch, capsys)
     assert make_table.main(["--check"]) == 1
 
 
+def test_check_on_a_fresh_clone_reads_the_committed_comparisons(tmp_path, monkeypatch):
+    """Without results/ (a fresh clone), --check compares with docs/results/."""
+    monkeypatch.setattr(make_table, "RESULTS", tmp_path / "results")
+    monkeypatch.setattr(make_table, "env_dir", lambda e: tmp_path / "results" / e)
+    monkeypatch.setattr(make_table, "README", tmp_path / "README.md")
+    monkeypatch.setattr(make_table, "COMMITTED", tmp_path / "committed")
+    path = _fake_comparison(tmp_path)
+    (tmp_path / "committed").mkdir()
+    path.rename(tmp_path / "committed" / "dubins1.json")
+    body = make_table.table(root=tmp_path / "committed")
+    (tmp_path / "README.md").write_text(f"{make_table.START}\n{body}{make_table.END}\n")
+    assert make_table.main(["--check"]) == 0
+    (tmp_path / "README.md").write_text(f"{make_table.START}\nold\n{make_table.END}\n")
+    assert make_table.main(["--check"]) == 1
+
+
 def test_claims_line_reads_the_targets_from_the_numbers():
     def ev(viol, succ):
         return {"across_seeds": {"violation_rate": {"mean": viol, "std": 0.0},
