@@ -123,22 +123,60 @@ def read_metrics(run_dir) -> list[dict[str, float]]:
         return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(fh)]
 
 
-def _prepare_folder(run_dir: Path, config: Config, resume: bool, force: bool) -> Config:
+# What a run folder may hold: ``--force`` replaces a folder only if every
+# entry is one of these (anything else is a user's file and is never deleted).
+RUN_ENTRIES = frozenset({"config.json", "run.json", "metrics.csv", "metrics.csv.tmp",
+                         "summary.json", "learning_curve.png", CHECKPOINT,
+                         CHECKPOINT + ".tmp", CHECKPOINT + ".old"})
+
+
+def _foreign_entries(run_dir: Path) -> list[str]:
+    return sorted(p.name for p in run_dir.iterdir() if p.name not in RUN_ENTRIES)
+
+
+def _set_aside(run_dir: Path) -> Path:
+    """Move a run folder that ``--force`` replaces out of the way (a sibling
+    hidden folder); it is deleted once the new run has saved a checkpoint."""
+    if run_dir.is_symlink():
+        raise RunError(f"{run_dir} is a symbolic link; --force replaces only real run folders")
+    foreign = _foreign_entries(run_dir)
+    if foreign:
+        shown = ", ".join(foreign[:5]) + (" ..." if len(foreign) > 5 else "")
+        raise RunError(f"{run_dir} holds files that are not part of a run ({shown}); "
+                       "--force replaces only an empty folder or a run folder")
+    aside = run_dir.parent / f".{run_dir.name}.replaced-{os.getpid()}"
+    if aside.exists():
+        shutil.rmtree(aside)
+    os.replace(run_dir, aside)
+    return aside
+
+
+def _prepare_folder(run_dir: Path, config: Config, resume: bool, force: bool):
+    """The run's config and, under ``force``, the old run moved aside (or None)."""
     if resume:
         if not (run_dir / "config.json").exists():
             raise RunError(f"cannot resume: {run_dir} is not a run folder (no config.json)")
         saved = Config.from_dict(json.loads((run_dir / "config.json").read_text()))
         if not recover_checkpoint(run_dir):
             raise RunError(f"cannot resume: {run_dir} has no checkpoint")
-        return saved
+        return saved, None
+    aside = None
     if run_dir.exists() and any(run_dir.iterdir()):
         if not force:
             raise RunError(f"{run_dir} exists; pass --resume to continue it or --force to "
-                           "overwrite it")
-        shutil.rmtree(run_dir)
+                           "replace it")
+        aside = _set_aside(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.json").write_text(config.to_json())
-    return config
+    return config, aside
+
+
+def _restore_aside(run_dir: Path, aside: Path | None) -> None:
+    """Put a replaced run back when the new one stopped before its first checkpoint."""
+    if aside is None or not aside.exists():
+        return
+    shutil.rmtree(run_dir, ignore_errors=True)
+    os.replace(aside, run_dir)
 
 
 def run(config: Config, run_dir, seeds: int = 3, base_seed: int = 0, resume: bool = False,
@@ -150,7 +188,15 @@ def run(config: Config, run_dir, seeds: int = 3, base_seed: int = 0, resume: boo
     continues to exactly the parameters an uninterrupted run reaches.
     """
     run_dir = Path(run_dir)
-    config = _prepare_folder(run_dir, config, resume, force)
+    config, aside = _prepare_folder(run_dir, config, resume, force)
+    try:
+        return _run(config, run_dir, seeds, base_seed, resume, progress, log, aside)
+    except BaseException:
+        _restore_aside(run_dir, aside)
+        raise
+
+
+def _run(config, run_dir, seeds, base_seed, resume, progress, log, aside):
     meta_path = run_dir / "run.json"
     if resume:
         meta = json.loads(meta_path.read_text())
@@ -194,12 +240,20 @@ def run(config: Config, run_dir, seeds: int = 3, base_seed: int = 0, resume: boo
             _append_metrics(run_dir, _metric_rows(metrics, done, steps_per_s))
             done += length
             _save_checkpoint(run_dir, state, done, elapsed)
+            if aside is not None:  # the new run has a checkpoint: the old one can go
+                shutil.rmtree(aside, ignore_errors=True)
+                aside = None
             bar.update(length)
             bar.set_postfix_str(_postfix(metrics, steps_per_s))
     except KeyboardInterrupt:
         bar.close()
-        log(f"interrupted: checkpoint after episode {done} kept in {run_dir}; continue with "
-            f"--resume {run_dir}")
+        if aside is not None:
+            log(f"interrupted before the first checkpoint; the replaced run is back in {run_dir}")
+        elif recover_checkpoint(run_dir):
+            log(f"interrupted: checkpoint after episode {done} kept in {run_dir}; continue with "
+                f"--resume {run_dir}")
+        else:
+            log(f"interrupted before the first checkpoint; nothing of {run_dir} to resume")
         raise
     bar.close()
     summary = summarise(run_dir, config, seeds, compile_seconds, elapsed)

@@ -221,6 +221,44 @@ def test_existing_folder_refused_unless_forced(tmp_path):
         runner.run(None, tmp_path / "x", resume=True, progress=False)
 
 
+def test_force_never_deletes_a_folder_that_is_not_a_run(tmp_path):
+    """--force replaces only a run folder: a user's files are refused, kept."""
+    target = tmp_path / "x"
+    (target / "sub").mkdir(parents=True)
+    (target / "notes.tex").write_text("mine")
+    (target / "sub" / "data.csv").write_text("1,2")
+    with pytest.raises(runner.RunError, match="not part of a run.*notes.tex"):
+        runner.run(tiny(), target, seeds=1, force=True, progress=False)
+    assert (target / "notes.tex").read_text() == "mine"
+    assert (target / "sub" / "data.csv").read_text() == "1,2"
+
+
+def test_force_keeps_the_old_run_until_the_new_one_has_a_checkpoint(tmp_path, monkeypatch):
+    run_dir = tmp_path / "r"
+    runner.run(tiny(episodes=2), run_dir, seeds=1, progress=False)
+    old_state = (run_dir / "checkpoint" / "state.msgpack").read_bytes()
+    real_save = runner._save_checkpoint
+
+    def interrupted_save(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    # Interrupted before the new run's first checkpoint: the old run is back, whole.
+    monkeypatch.setattr(runner, "_save_checkpoint", interrupted_save)
+    logs = []
+    with pytest.raises(KeyboardInterrupt):
+        runner.run(tiny(episodes=4), run_dir, seeds=1, force=True, progress=False,
+                   log=logs.append)
+    assert (run_dir / "checkpoint" / "state.msgpack").read_bytes() == old_state
+    assert json.loads((run_dir / "config.json").read_text())["episodes"] == 2
+    assert "replaced run is back" in logs[-1]
+    assert not list(tmp_path.glob(".r.replaced-*"))
+    # Once the new run saves, the old one is gone and nothing is left aside.
+    monkeypatch.setattr(runner, "_save_checkpoint", real_save)
+    runner.run(tiny(episodes=4), run_dir, seeds=1, force=True, progress=False)
+    assert json.loads((run_dir / "config.json").read_text())["episodes"] == 4
+    assert not list(tmp_path.glob(".r.replaced-*"))
+
+
 def test_divergence_stops_with_seed_and_episode(tmp_path):
     cfg = tiny(episodes=4)
     cfg = dataclasses.replace(cfg, ddpg=dataclasses.replace(cfg.ddpg, critic_lr=1e30,
