@@ -1,10 +1,20 @@
-"""The results table (env x shield x shift), generated into the README between markers.
+"""The results tables, generated from the comparisons into the README and docs/results.md.
 
-    python -m experiments.make_table            # write results/table.md and the README
-    python -m experiments.make_table --check    # exit 1 if the README table is stale
+    python -m experiments.make_table            # write results/table.md and both documents
+    python -m experiments.make_table --check    # exit 1 if either document is stale
 
-``make reproduce`` also copies each comparison to ``docs/results/<env>.json`` (committed),
-so a test can check the README against them without rerunning anything.
+Both read ``results/<env>/comparison.json`` where ``results/`` holds any, and the
+committed copies ``docs/results/<env>.json`` otherwise (a fresh clone).
+
+The README holds one block, the headline table (every env and shield mode under
+the adversarial shift). docs/results.md holds the runs and their machines, each
+env's claim line, the full env x shield x shift table, and per env a per-seed
+block that adds the committed diagnoses (``docs/results/diagnose_*_<env>.json``).
+Everything between a pair of markers is generated; the rest is written by hand.
+
+``make reproduce`` also copies each comparison to ``docs/results/<env>.json``
+(committed), so a test can check both documents against them without rerunning
+anything.
 """
 
 from __future__ import annotations
@@ -15,14 +25,34 @@ import shutil
 import sys
 from pathlib import Path
 
+import numpy as np
 from dsrl_jax.compare import table_rows
+
 from experiments.common import COMMITTED, ENVS, RESULTS, env_dir
 
+# The README's block: the headline table.
 START, END = "<!-- results-table:start -->", "<!-- results-table:end -->"
+# docs/results.md's blocks: the full results, and one per-seed block per env.
+FULL_START, FULL_END = "<!-- full-results:start -->", "<!-- full-results:end -->"
 # The last reproduce's wall time: a measurement of one run, not derived from the
-# comparisons, so it lives outside the checked table block.
+# comparisons, so it lives outside the checked blocks.
 TIME_START, TIME_END = "<!-- reproduce-time:start -->", "<!-- reproduce-time:end -->"
 README = Path("README.md")
+RESULTS_DOC = Path("docs/results.md")
+
+SHIELDED = ("nominal", "dsrl", "robust")
+# The paper's claim as checked here (docs/method.md, "Evaluation under distribution
+# shift"): under the adversarial shift dsrl violates in at most 2% of episodes
+# with at least 90% success, the nominal shield violates in at least 30 points
+# more, and robust is at least as safe as dsrl.
+DSRL_MAX_VIOLATION, DSRL_MIN_SUCCESS, NOMINAL_MIN_GAP = 0.02, 0.9, 0.3
+# A diagnosis describes the comparison's runs only if its learned omega is theirs
+# (diagnose_unshifted stores omega rounded to 4 decimals).
+OMEGA_TOLERANCE = 1e-3
+
+
+def seeds_markers(env: str) -> tuple[str, str]:
+    return f"<!-- seeds-{env}:start -->", f"<!-- seeds-{env}:end -->"
 
 
 def _rate(res, mode, shift, name="violation_rate") -> float | None:
@@ -34,11 +64,25 @@ def _rate(res, mode, shift, name="violation_rate") -> float | None:
         return None
 
 
+def _spread(ev, name) -> str:
+    a = ev["across_seeds"][name]
+    return f"{a['mean']:.2f} ± {a['std']:.2f}"
+
+
+def _pct(x) -> str:
+    return "–" if x is None else f"{x:.0%}"
+
+
+def _vs(d) -> str:
+    """``violations / success`` of one evaluation record."""
+    return f"{_pct(d['violation_rate'])} / {_pct(d['success_rate'])}"
+
+
 def claims(res) -> str:
-    """The paper's claim, checked on one comparison (issue 5's targets), one line."""
-    v = {m: _rate(res, m, "adversarial") for m in ("nominal", "dsrl", "robust")}
+    """The paper's claim, checked on one comparison, one line."""
+    v = {m: _rate(res, m, "adversarial") for m in SHIELDED}
     s = {m: _rate(res, m, "adversarial", "success_rate") for m in ("dsrl", "robust")}
-    n = {m: _rate(res, m, "nominal") for m in ("nominal", "dsrl", "robust")}
+    n = {m: _rate(res, m, "nominal") for m in SHIELDED}
     if None in v.values() or None in s.values() or None in n.values():
         return (f"- `{res['env']}`: incomplete comparison (needs nominal, dsrl and robust "
                 "under the nominal and adversarial shifts).")
@@ -49,53 +93,265 @@ def claims(res) -> str:
 
     return (
         f"- `{res['env']}` under the adversarial shift: dsrl violates in {v['dsrl']:.0%} with "
-        f"{s['dsrl']:.0%} success (target ≤ 2% and ≥ 90%: "
-        f"{mark(v['dsrl'] <= 0.02 and s['dsrl'] >= 0.9)}); nominal in {v['nominal']:.0%}, "
-        f"{100 * (v['nominal'] - v['dsrl']):.0f} points more (target ≥ 30: "
-        f"{mark(round(v['nominal'] - v['dsrl'], 2) >= 0.3)}); robust in {v['robust']:.0%} with "
-        f"{s['robust']:.0%} success (at least as safe as dsrl: "
+        f"{s['dsrl']:.0%} success (target ≤ {DSRL_MAX_VIOLATION:.0%} and "
+        f"≥ {DSRL_MIN_SUCCESS:.0%}: "
+        f"{mark(v['dsrl'] <= DSRL_MAX_VIOLATION and s['dsrl'] >= DSRL_MIN_SUCCESS)}); "
+        f"nominal in {v['nominal']:.0%}, "
+        f"{100 * (v['nominal'] - v['dsrl']):.0f} points more (target ≥ "
+        f"{100 * NOMINAL_MIN_GAP:.0f}: "
+        f"{mark(round(v['nominal'] - v['dsrl'], 2) >= NOMINAL_MIN_GAP)}); robust in "
+        f"{v['robust']:.0%} with {s['robust']:.0%} success (at least as safe as dsrl: "
         f"{mark(v['robust'] <= v['dsrl'])}). Without a shift, "
         + ("no shielded mode violates." if not no_shift else
            f"**{', '.join(no_shift)} violate{'s' if len(no_shift) == 1 else ''}**.")
     )
 
 
-def hosts(res) -> str:
-    """Where one comparison was trained: the hosts its modes' summaries record
-    (per-seed results repeat bit for bit on one host only)."""
+def hosts(res) -> tuple[str, str]:
+    """Where one comparison was trained and evaluated, as the two cells of the
+    runs table (per-seed results repeat bit for bit on one machine only)."""
     trained = {m.get("train", {}).get("machine") for m in res["modes"].values()}
-    if None not in trained:
-        return f"`{res['env']}`: trained on {'; '.join(sorted(trained))}"
-    if "machine" in res:  # runs trained before summaries recorded it, evaluated here
-        return f"`{res['env']}`: evaluated on {res['machine']} (training host not recorded)"
-    return f"`{res['env']}`: trained on a host it does not record (before session 7)"
+    train = "not recorded" if None in trained else "; ".join(sorted(trained))
+    return train, res.get("machine", "not recorded")
+
+
+def _load(env: str, root: Path | None) -> dict | None:
+    path = env_dir(env) / "comparison.json" if root is None else root / f"{env}.json"
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def comparisons(envs=ENVS, root: Path | None = None) -> list[dict]:
+    """The comparisons in ``results/<env>/comparison.json`` (or ``root/<env>.json``)."""
+    return [res for res in (_load(env, root) for env in envs) if res is not None]
+
+
+def _notes(results) -> str:
+    return "; ".join(f"`{r['env']}`: {r['seeds']} seeds, ρ = {r['rho']:g}" for r in results)
+
+
+def headline(results) -> str:
+    """The README's block: every env and shield mode under the adversarial shift."""
+    lines = ["| env | shield | violation rate | success rate |", "|---|---|---|---|"]
+    for res in results:
+        for mode, mres in res["modes"].items():
+            ev = mres["eval"].get("adversarial")
+            if ev is not None:
+                lines.append(f"| {res['env']} | {mode} | {_spread(ev, 'violation_rate')} | "
+                             f"{_spread(ev, 'success_rate')} |")
+    header = ("Under the adversarial shift (the prior's mean moved by ρ in the worst of ≥ 16 "
+              "directions, per seed), mean ± std over seeds of the share of evaluation "
+              "episodes that cross a barrier (violation rate) and that reach the goal "
+              f"(success rate). {_notes(results)}. All shifts, min h and returns: "
+              "[docs/results.md](docs/results.md).")
+    return header + "\n\n" + "\n".join(lines) + "\n"
 
 
 def table(envs=ENVS, root: Path | None = None) -> str:
-    """The block's body from ``results/<env>/comparison.json`` (or ``root/<env>.json``)."""
+    """The README block's body from the comparisons (see ``comparisons``)."""
+    return headline(comparisons(envs, root))
+
+
+def full(results) -> str:
+    """docs/results.md's main block: the runs, the claim lines and the full table."""
+    runs = ["| env | seeds | training episodes | ρ | evaluation episodes per seed and shift "
+            "| trained on | evaluated on | training time, 4 modes (min) |",
+            "|---|---|---|---|---|---|---|---|"]
     lines = ["| env | shield | shift | violation rate | min h | success rate | return |",
              "|---|---|---|---|---|---|---|"]
-    notes, checks, where = [], [], []
-    for env in envs:
-        path = env_dir(env) / "comparison.json" if root is None else root / f"{env}.json"
-        if not path.exists():
-            continue
-        res = json.loads(path.read_text())
-        notes.append(f"`{env}`: {res['seeds']} seeds, {res['episodes']} episodes, "
-                     f"ρ = {res['rho']:g}")
-        lines += table_rows(res, prefix=f"{env} | ")
+    checks = []
+    for res in results:
+        trained, evaluated = hosts(res)
+        seconds = sum(m.get("train", {}).get("train_seconds", 0.0)
+                      for m in res["modes"].values())
+        episodes = {ev.get("per_seed", [{}])[0].get("episodes")
+                    for m in res["modes"].values() for ev in m["eval"].values()} - {None}
+        runs.append(f"| {res['env']} | {res['seeds']} | {res['episodes']} | {res['rho']:g} | "
+                    f"{', '.join(str(e) for e in sorted(episodes)) or '–'} | {trained} | "
+                    f"{evaluated} | {seconds / 60:.0f} |")
+        lines += table_rows(res, prefix=f"{res['env']} | ")
         checks.append(claims(res))
-        where.append(hosts(res))
-    header = ("Mean ± std over seeds; min h is the lowest barrier value over all evaluation "
-              "episodes (negative = violated). " + "; ".join(notes) + ". "
-              + "; ".join(where) + ".")
-    return (header + "\n\n" + "\n".join(checks) + "\n\n" + "\n".join(lines) + "\n")
+    return ("### Runs\n\n" + "\n".join(runs) + "\n\n### The paper's claim, per env\n\n"
+            + "\n".join(checks) + "\n\n### Every shield mode under every shift\n\n"
+            "Mean ± std over seeds; min h is the lowest barrier value over all evaluation "
+            "episodes (negative = violated).\n\n" + "\n".join(lines) + "\n")
+
+
+def _diagnosis(kind: str, res: dict) -> dict | None:
+    """``docs/results/diagnose_<kind>_<env>.json`` if it was made from these runs."""
+    path = COMMITTED / f"diagnose_{kind}_{res['env']}.json"
+    if not path.exists():
+        return None
+    diag = json.loads(path.read_text())
+    if kind == "settling":  # every mode's seeds, each replayed along its worst direction
+        pairs = [(s.get("direction"), ev.get("direction"))
+                 for mode, seeds in diag.get("modes", {}).items()
+                 for s, ev in zip(seeds, res["modes"].get(mode, {}).get("eval", {}).get(
+                     "adversarial", {}).get("per_seed", [None] * len(seeds)), strict=True)
+                 if ev is not None] or [(None, None)]
+    else:  # dsrl's seeds, identified by their learned omega
+        key = "omega" if kind == "unshifted" else "learned_omega"
+        learned = [s.get(key) for s in diag.get("seeds", [])]
+        final = res["modes"].get("dsrl", {}).get("train", {}).get("omega_final") or []
+        pairs = (list(zip(learned, final, strict=True)) if len(learned) == len(final) > 0
+                 else [(None, None)])
+    if any(a is None or b is None or np.max(np.abs(np.subtract(a, b))) > OMEGA_TOLERANCE
+           for a, b in pairs):
+        return {"stale": path.name}
+    return diag
+
+
+def _omega(w, dims) -> str:
+    comps = w if dims is None else [w[i] for i in dims]
+    return "(" + ", ".join(f"{c + 0.0 if round(c, 2) else 0.0:.2f}" for c in comps) + ")"
+
+
+def _per_seed_runs(res) -> list[str]:
+    modes = [m for m in SHIELDED if "adversarial" in res["modes"].get(m, {}).get("eval", {})]
+    adv = {m: res["modes"][m]["eval"]["adversarial"]["per_seed"] for m in modes}
+    dsrl = res["modes"].get("dsrl", {}).get("train", {})
+    whole = dsrl.get("whole_run", {})
+    dims = res.get("config", {}).get("env_config", {}).get("ambiguity_dims")
+    head = (["seed"] + [f"{m}, final window" for m in modes]
+            + [f"{m}, adversarial shift" for m in modes]
+            + ["dsrl's learned ω", "dsrl's violating episodes, whole run (training / "
+               "evaluation rollouts)"])
+    out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    n = len(next(iter(adv.values()), []))
+    for i in range(n):
+        cells = [str(adv[modes[0]][i]["seed"])]
+        cells += [_vs({k: res["modes"][m]["train"][k]["per_seed"][i]
+                       for k in ("violation_rate", "success_rate")}) for m in modes]
+        cells += [_vs(adv[m][i]) for m in modes]
+        omega = dsrl.get("omega_final")
+        cells.append("–" if omega is None else _omega(omega[i], dims))
+        tr, ev = whole.get("train_violating_episodes"), whole.get("eval_violating_episodes")
+        cells.append("–" if tr is None else f"{tr[i]} / {ev[i]} of {res['episodes']}")
+        out.append("| " + " | ".join(cells) + " |")
+    return out
+
+
+def _per_seed_beliefs(res, direction, landscape, unshifted) -> list[str]:
+    dims = res.get("config", {}).get("env_config", {}).get("ambiguity_dims")
+    head = ["seed"]
+    if direction:
+        head += ["rows at the learned ω (as evaluated)", "rows at the true shifted mean",
+                 "rows at the prior mean"]
+    if landscape:
+        head += [f"best of {landscape['candidates']} boundary points of L",
+                 "rows at the best point",
+                 "L at the learned ω / at the best point (angle between them)",
+                 "L's rollouts crossing h = 0: learned ω / best point",
+                 "L's rollouts' final goal distance (m): learned ω / best point"]
+    if unshifted:
+        head += ["no shift: violations with the learned ω / the prior mean"]
+    out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for i, seed in enumerate(s["seed"] for s in (direction or landscape or unshifted)["seeds"]):
+        cells = [str(seed)]
+        if direction:
+            d = direction["seeds"][i]
+            cells += [_vs(d["learned"]), _vs(d["true_mean"]), _vs(d["prior_mean"])]
+        if landscape:
+            d = landscape["seeds"][i]
+            learned, best = d["loss_rollouts_with_learned"], d["loss_rollouts_with_best"]
+            cells += [_omega(d["best_omega"], dims), _vs(d["adversarial_with_best"]),
+                      f"{d['learned_loss']:.1f} / {d['best_loss']:.1f} ({d['angle_deg']:.0f}°)",
+                      f"{_pct(learned['crossing_rate'])} / {_pct(best['crossing_rate'])}",
+                      f"{learned['final_goal_distance']:.2f} / "
+                      f"{best['final_goal_distance']:.2f}"]
+        if unshifted:
+            d = unshifted["seeds"][i]
+            cells.append(f"{_pct(d['learned_omega']['violation_rate'])} / "
+                         f"{_pct(d['prior_mean']['violation_rate'])}")
+        out.append("| " + " | ".join(cells) + " |")
+    return out
+
+
+def _settling(res, settling) -> list[str]:
+    modes = list(settling["modes"])
+    head = ["force size"] + [f"{m}: success / settling distance per seed (m)" for m in modes]
+    out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for i, shift in enumerate(settling["modes"][modes[0]][0]["shifts"]):
+        cells = [f"{shift['size']:.1f}"]
+        for m in modes:
+            seeds = settling["modes"][m]
+            succ = float(np.mean([s["shifts"][i]["success_rate"] for s in seeds]))
+            dist = ", ".join(f"{s['shifts'][i]['tail_distance_median']:.2f}" for s in seeds)
+            cells.append(f"{_pct(succ)} / {dist}")
+        out.append("| " + " | ".join(cells) + " |")
+    worst = max(s["violation_rate"] for seeds in settling["modes"].values()
+                for seed in seeds for s in seed["shifts"])
+    out += ["", "No replayed episode violates at any size." if worst == 0 else
+            f"At worst {_pct(worst)} of one seed's replayed episodes violate."]
+    return out
+
+
+def per_seed(res) -> str:
+    """One env's per-seed block: the comparison's seeds, then the committed
+    diagnoses of dsrl's shield that were made from the same runs."""
+    episodes = res["modes"].get("dsrl", res["modes"][next(iter(res["modes"]))])["eval"].get(
+        "adversarial", {}).get("per_seed", [{}])[0].get("episodes", "?")
+    window = res["modes"].get("dsrl", {}).get("train", {}).get("final_window", "the last")
+    parts = [f"Per seed, violations / success: under the seed's worst shift over {episodes} "
+             f"episodes, and in the training run's own evaluation without a shift over its "
+             f"final window ({window} episodes):", "", *_per_seed_runs(res)]
+    found = {k: _diagnosis(k, res) for k in ("direction", "landscape", "unshifted", "settling")}
+    stale = [d["stale"] for d in found.values() if d and "stale" in d]
+    found = {k: (None if d is None or "stale" in d else d) for k, d in found.items()}
+    beliefs = [k for k in ("direction", "landscape", "unshifted") if found[k]]
+    if beliefs:
+        scripts = ", ".join(f"`python -m experiments.diagnose_{k} --env {res['env']}`"
+                            for k in beliefs)
+        parts += ["", "dsrl's final policies replayed on the same worst-shift episodes with "
+                  f"other disturbances in the shield's rows (violations / success; {scripts}):",
+                  "",
+                  *_per_seed_beliefs(res, found["direction"], found["landscape"],
+                                     found["unshifted"])]
+    if found["settling"]:
+        parts += ["", "Every seed's worst-direction force at growing size, the true force in "
+                  f"the shield, over {found['settling']['horizons']} horizons "
+                  f"(`python -m experiments.diagnose_settling --env {res['env']}`; success "
+                  "within one horizon; settling distance: the median goal distance over the "
+                  "last 10% of the replay; the goal tolerance is "
+                  f"{found['settling']['goal_tolerance']:g} m):", "",
+                  *_settling(res, found["settling"])]
+    if stale:
+        parts += ["", f"Not shown, made from other runs than this comparison: "
+                  f"{', '.join(stale)} (rerun its script)."]
+    return "\n".join(parts) + "\n"
+
+
+def _has_seeds(res) -> bool:
+    """Whether a comparison carries the per-seed records its per-seed block needs."""
+    modes = [res["modes"][m] for m in SHIELDED if m in res["modes"]]
+    return bool(modes) and all(
+        "per_seed" in m.get("eval", {}).get("adversarial", {})
+        and all("per_seed" in m.get("train", {}).get(k, {})
+                for k in ("violation_rate", "success_rate")) for m in modes)
+
+
+def doc_blocks(results) -> dict[tuple[str, str], str]:
+    """docs/results.md's generated blocks, by their markers."""
+    blocks = {(FULL_START, FULL_END): full(results)}
+    for res in results:
+        if _has_seeds(res):
+            blocks[seeds_markers(res["env"])] = per_seed(res)
+    return blocks
 
 
 def replace_block(text: str, body: str, start: str = START, end: str = END) -> str:
     if start not in text or end not in text:
-        raise SystemExit(f"README.md lacks the {start} / {end} markers")
+        raise SystemExit(f"the document lacks the {start} / {end} markers")
     return text[: text.index(start) + len(start)] + "\n" + body + text[text.index(end):]
+
+
+def fill_doc(text: str, blocks: dict) -> str:
+    """``text`` with every block replaced; a block whose markers are missing is
+    appended at the end (so a new env's block appears without editing by hand)."""
+    for (start, end), body in blocks.items():
+        if start not in text or end not in text:
+            text = text.rstrip("\n") + ("\n\n" if text.strip() else "") + f"{start}\n{end}\n"
+        text = replace_block(text, body, start, end)
+    return text
 
 
 def timing_line(envs) -> str | None:
@@ -110,7 +366,8 @@ def timing_line(envs) -> str | None:
     how = (f"reusing the cached results of {', '.join(cached)}" if cached
            else f"training and evaluating {', '.join(t['envs'])} from scratch")
     return (f"The last `make reproduce` ({how}) took {t['seconds'] / 60:.1f} min on "
-            f"{t.get('machine', 'this machine')} (`results/reproduce_time.json`).\n")
+            f"{t.get('machine', 'a machine it does not record')} "
+            "(`results/reproduce_time.json`).\n")
 
 
 def tabled_envs(envs=ENVS) -> list[str]:
@@ -118,7 +375,7 @@ def tabled_envs(envs=ENVS) -> list[str]:
 
 
 def readme_block(text: str, start: str = START, end: str = END) -> str:
-    """What the README holds between two markers."""
+    """What a document holds between two markers."""
     return text[text.index(start) + len(start) + 1: text.index(end)]
 
 
@@ -127,30 +384,36 @@ def main(argv=None) -> int:
     p.add_argument("--check", action="store_true")
     args = p.parse_args(argv)
     readme = README.read_text()
-    if args.check and not tabled_envs():
-        # A fresh clone has no results/: check against the committed copies.
-        body = table(root=COMMITTED)
-    else:
-        body = table()
+    doc = RESULTS_DOC.read_text() if RESULTS_DOC.exists() else ""
+    # A fresh clone has no results/: generate from, or check against, the committed copies.
+    results = comparisons(root=None if tabled_envs() else COMMITTED)
+    blocks = doc_blocks(results)
     if args.check:
-        if replace_block(readme, body) != readme:
-            print("README results table is stale: run `python -m experiments.make_table`",
-                  file=sys.stderr)
+        stale = []
+        if replace_block(readme, headline(results)) != readme:
+            stale.append(str(README))
+        if fill_doc(doc, blocks) != doc:
+            stale.append(str(RESULTS_DOC))
+        if stale:
+            print(f"stale results in {' and '.join(stale)}: run "
+                  "`python -m experiments.make_table`", file=sys.stderr)
             return 1
-        print("README results table is up to date")
+        print(f"{README} and {RESULTS_DOC} results are up to date")
         return 0
     RESULTS.mkdir(exist_ok=True)
-    (RESULTS / "table.md").write_text(body)
+    (RESULTS / "table.md").write_text(full(results))
     COMMITTED.mkdir(parents=True, exist_ok=True)
     tabled = tabled_envs()
     for env in tabled:
         shutil.copy2(env_dir(env) / "comparison.json", COMMITTED / f"{env}.json")
-    readme = replace_block(readme, body)
+    README.write_text(replace_block(readme, headline(results)))
+    doc = fill_doc(doc, blocks)
     line = timing_line(tabled)
-    if line is not None and TIME_START in readme:
-        readme = replace_block(readme, line, TIME_START, TIME_END)
-    README.write_text(readme)
-    print("wrote results/table.md and the README table")
+    if line is not None and TIME_START in doc:
+        doc = replace_block(doc, line, TIME_START, TIME_END)
+    RESULTS_DOC.parent.mkdir(parents=True, exist_ok=True)
+    RESULTS_DOC.write_text(doc)
+    print(f"wrote results/table.md, the {README} table and {RESULTS_DOC}")
     return 0
 
 

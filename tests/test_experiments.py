@@ -1,63 +1,120 @@
-"""The README table generator and its staleness check."""
+"""The results generator (README table, docs/results.md) and its staleness check."""
 
 import json
+import re
 from pathlib import Path
 
 import pytest
 
 from experiments import make_table
 
+# Phrases that tell history instead of stating rules (history lives in CHANGELOG.md).
+HISTORY = re.compile(r"session [0-9]|issue [0-9]|earlier host|this host|used to|old default",
+                     re.IGNORECASE)
 
-def _fake_comparison(root, env="dubins1", viol=0.25):
+
+def _ev(viol, succ=0.9, seeds=(), direction=(1.0, 0.0, 0.0)):
+    """One evaluation record; ``seeds`` gives per-seed (violation, success) pairs."""
     ev = {"across_seeds": {"violation_rate": {"mean": viol, "std": 0.1},
-                           "success_rate": {"mean": 0.9, "std": 0.05},
+                           "success_rate": {"mean": succ, "std": 0.05},
                            "mean_return": {"mean": -250.0, "std": 12.0}},
           "pooled": {"min_h": -0.04}}
+    if seeds:
+        ev["per_seed"] = [{"seed": i, "direction": list(direction), "violation_rate": v,
+                           "success_rate": s, "episodes": 32} for i, (v, s) in enumerate(seeds)]
+    return ev
+
+
+def _fake_comparison(root, env="dubins1", viol=0.25):
     res = {"env": env, "seeds": 5, "episodes": 150, "rho": 0.5,
-           "modes": {"nominal": {"eval": {"adversarial": ev}}}}
+           "modes": {"nominal": {"eval": {"adversarial": _ev(viol)}}}}
     path = root / "results" / env / "comparison.json"
     path.parent.mkdir(parents=True)
     path.write_text(json.dumps(res))
     return path
 
 
-def test_table_is_generated_and_stale_check_fails(tmp_path, monkeypatch, capsys):
-    monkeypatch.chdir(tmp_path)
+def _full_comparison(env="dubins1", machine="A (AVX2)"):
+    """Two seeds, three shielded modes, with the per-seed records a run writes."""
+    modes = {}
+    for mode, viol in (("nominal", 0.5), ("dsrl", 0.0625), ("robust", 0.0)):
+        train = {"violation_rate": {"per_seed": [0.0, 0.0]},
+                 "success_rate": {"per_seed": [1.0, 0.5]},
+                 "whole_run": {"train_violating_episodes": [0, 3],
+                               "eval_violating_episodes": [1, 0]},
+                 "omega_final": [[0.3, 0.4, 0.0], [0.0, -0.5, 0.0]],
+                 "train_seconds": 60.0, "machine": machine}
+        modes[mode] = {"train": train, "eval": {
+            "nominal": _ev(0.0, 1.0, [(0.0, 1.0), (0.0, 1.0)]),
+            "adversarial": _ev(viol, 0.9, [(viol, 1.0), (viol, 0.8)])}}
+    return {"env": env, "seeds": 2, "episodes": 150, "rho": 0.5, "machine": machine,
+            "config": {"env_config": {"ambiguity_dims": None}}, "modes": modes}
+
+
+def _paths(monkeypatch, tmp_path):
     monkeypatch.setattr(make_table, "RESULTS", tmp_path / "results")
     monkeypatch.setattr(make_table, "env_dir", lambda e: tmp_path / "results" / e)
     monkeypatch.setattr(make_table, "README", tmp_path / "README.md")
+    monkeypatch.setattr(make_table, "RESULTS_DOC", tmp_path / "docs" / "results.md")
+    monkeypatch.setattr(make_table, "COMMITTED", tmp_path / "committed")
+
+
+def test_table_is_generated_and_stale_check_fails(tmp_path, monkeypatch, capsys):
+    _paths(monkeypatch, tmp_path)
     (tmp_path / "README.md").write_text(f"intro\n{make_table.START}\nold\n{make_table.END}\nend\n")
     path = _fake_comparison(tmp_path)
     assert make_table.main(["--check"]) == 1  # "old" is stale
     assert make_table.main([]) == 0
     text = (tmp_path / "README.md").read_text()
-    assert "| dubins1 | nominal | adversarial | 0.25 ± 0.10 | -0.040 | 0.90 ± 0.05 |" in text
+    assert "| dubins1 | nominal | 0.25 ± 0.10 | 0.90 ± 0.05 |" in text  # the headline
+    assert "| dubins1 | nominal | adversarial |" not in text
     assert text.startswith("intro\n") and text.endswith("end\n")
+    doc = (tmp_path / "docs" / "results.md").read_text()  # created with its blocks
+    assert "| dubins1 | nominal | adversarial | 0.25 ± 0.10 | -0.040 | 0.90 ± 0.05 |" in doc
     assert make_table.main(["--check"]) == 0
-    # A new result makes the README stale again.
+    # A new result makes both documents stale again.
     data = json.loads(path.read_text())
     data["modes"]["nominal"]["eval"]["adversarial"]["across_seeds"]["violation_rate"]["mean"] = 0.5
     path.write_text(json.dumps(data))
     assert make_table.main(["--check"]) == 1
+    assert "README.md and" in capsys.readouterr().err
 
 
-def test_check_on_a_fresh_clone_reads_the_committed_comparisons(tmp_path, monkeypatch):
+def test_hand_written_text_around_the_results_tables_is_kept(tmp_path, monkeypatch):
+    _paths(monkeypatch, tmp_path)
+    (tmp_path / "README.md").write_text(f"{make_table.START}\n{make_table.END}\n")
+    _fake_comparison(tmp_path)
+    doc = tmp_path / "docs" / "results.md"
+    doc.parent.mkdir()
+    doc.write_text(f"# Results\n\nprose\n\n{make_table.FULL_START}\nold\n{make_table.FULL_END}\n"
+                   "\nmore prose\n")
+    assert make_table.main(["--check"]) == 1
+    assert make_table.main([]) == 0
+    text = doc.read_text()
+    assert text.startswith("# Results\n\nprose\n\n") and text.endswith("\nmore prose\n")
+    assert "old" not in text and make_table.main(["--check"]) == 0
+    doc.write_text(text.replace("more prose", "other prose"))  # prose is not checked
+    assert make_table.main(["--check"]) == 0
+
+
+def test_table_check_on_a_fresh_clone_reads_the_committed_comparisons(tmp_path, monkeypatch):
     """Without results/ (a fresh clone), --check compares with docs/results/."""
-    monkeypatch.setattr(make_table, "RESULTS", tmp_path / "results")
-    monkeypatch.setattr(make_table, "env_dir", lambda e: tmp_path / "results" / e)
-    monkeypatch.setattr(make_table, "README", tmp_path / "README.md")
-    monkeypatch.setattr(make_table, "COMMITTED", tmp_path / "committed")
+    _paths(monkeypatch, tmp_path)
     path = _fake_comparison(tmp_path)
     (tmp_path / "committed").mkdir()
     path.rename(tmp_path / "committed" / "dubins1.json")
     body = make_table.table(root=tmp_path / "committed")
     (tmp_path / "README.md").write_text(f"{make_table.START}\n{body}{make_table.END}\n")
+    results = make_table.comparisons(root=tmp_path / "committed")
+    (tmp_path / "docs").mkdir()
+    (tmp_path / "docs" / "results.md").write_text(
+        make_table.fill_doc("", make_table.doc_blocks(results)))
     assert make_table.main(["--check"]) == 0
     (tmp_path / "README.md").write_text(f"{make_table.START}\nold\n{make_table.END}\n")
     assert make_table.main(["--check"]) == 1
 
 
-def test_claims_line_reads_the_targets_from_the_numbers():
+def test_table_claims_line_reads_the_targets_from_the_numbers():
     def ev(viol, succ):
         return {"across_seeds": {"violation_rate": {"mean": viol, "std": 0.0},
                                  "success_rate": {"mean": succ, "std": 0.0}}}
@@ -74,23 +131,63 @@ def test_claims_line_reads_the_targets_from_the_numbers():
     assert bad.count("**not met**") == 2 and "24 points more" in bad  # robust is still met
 
 
-def test_table_names_the_host_each_comparison_was_trained_on():
-    def res(*machines):
+def test_runs_table_names_the_machine_each_comparison_was_trained_on():
+    def res(*machines, evaluated=None):
         modes = {f"m{i}": {"train": {} if m is None else {"machine": m}}
                  for i, m in enumerate(machines)}
-        return {"env": "quad", "modes": modes}
+        return {"env": "quad", "modes": modes,
+                **({} if evaluated is None else {"machine": evaluated})}
 
-    assert make_table.hosts(res("A (AVX2)", "A (AVX2)")) == "`quad`: trained on A (AVX2)"
-    assert make_table.hosts(res("A (AVX2)", "B (AVX-512)")) == \
-        "`quad`: trained on A (AVX2); B (AVX-512)"
-    assert "does not record" in make_table.hosts(res("A (AVX2)", None))
-    evaluated = {**res("A (AVX2)", None), "machine": "C (AVX2)"}
-    assert make_table.hosts(evaluated) == \
-        "`quad`: evaluated on C (AVX2) (training host not recorded)"
+    assert make_table.hosts(res("A (AVX2)", "A (AVX2)")) == ("A (AVX2)", "not recorded")
+    assert make_table.hosts(res("A (AVX2)", "B (AVX-512)", evaluated="C")) == \
+        ("A (AVX2); B (AVX-512)", "C")
+    assert make_table.hosts(res("A (AVX2)", None, evaluated="C (AVX2)")) == \
+        ("not recorded", "C (AVX2)")
+    row = make_table.full([_full_comparison(machine="D (AVX2)")]).split("\n")
+    assert "| dubins1 | 2 | 150 | 0.5 | 32 | D (AVX2) | D (AVX2) | 3 |" in row
 
 
-def test_readme_table_matches_the_committed_comparisons():
-    """CI's staleness check: the README block is what docs/results/*.json give."""
+def test_per_seed_tables_show_the_diagnoses_made_from_the_same_runs(tmp_path, monkeypatch):
+    _paths(monkeypatch, tmp_path)
+    res = _full_comparison()
+    block = make_table.per_seed(res)
+    # seed 1: final window 0% / 50%, worst shift nominal 50% / 80%, dsrl 6% / 80%
+    assert "| 1 | 0% / 100% | 0% / 100% | 0% / 100% |" not in block
+    assert "| 1 | 0% / 50% | 0% / 50% | 0% / 50% | 50% / 80% | 6% / 80% | 0% / 80% |" in block
+    assert "(0.00, -0.50, 0.00) | 3 / 0 of 150 |" in block
+    assert "true shifted mean" not in block  # no diagnosis committed
+    (tmp_path / "committed").mkdir()
+    seeds = [{"seed": i, "learned_omega": w, "learned": {"violation_rate": 0.0625,
+                                                         "success_rate": 1.0},
+              "true_mean": {"violation_rate": 0.0, "success_rate": 1.0},
+              "prior_mean": {"violation_rate": 1.0, "success_rate": 0.0}}
+             for i, w in enumerate(res["modes"]["dsrl"]["train"]["omega_final"])]
+    diag = tmp_path / "committed" / "diagnose_direction_dubins1.json"
+    diag.write_text(json.dumps({"env": "dubins1", "seeds": seeds}))
+    block = make_table.per_seed(res)
+    assert "| 0 | 6% / 100% | 0% / 100% | 100% / 0% |" in block
+    assert "diagnose_direction --env dubins1" in block
+    # A diagnosis of other runs (another learned omega) is left out, and named.
+    seeds[1]["learned_omega"] = [0.5, 0.0, 0.0]
+    diag.write_text(json.dumps({"env": "dubins1", "seeds": seeds}))
+    block = make_table.per_seed(res)
+    assert "true shifted mean" not in block and "diagnose_direction_dubins1.json" in block
+    assert make_table.doc_blocks([res]).keys() == {
+        (make_table.FULL_START, make_table.FULL_END), make_table.seeds_markers("dubins1")}
+
+
+def test_generated_table_text_states_rules_not_history():
+    """What the generator writes speaks of data, never of work periods or hosts
+    by their history (provenance is a column of the runs table)."""
+    root = Path(__file__).resolve().parents[1]
+    results = make_table.comparisons(root=root / "docs" / "results") or [_full_comparison()]
+    text = make_table.headline(results) + "".join(make_table.doc_blocks(results).values())
+    assert not HISTORY.search(text), HISTORY.search(text)
+    assert not HISTORY.search(Path(make_table.__file__).read_text())
+
+
+def test_readme_table_and_results_page_match_the_committed_comparisons():
+    """CI's staleness check: the generated blocks are what docs/results/*.json give."""
     root = Path(__file__).resolve().parents[1]
     committed = root / "docs" / "results"
     if not any(committed.glob("*.json")):
@@ -98,6 +195,11 @@ def test_readme_table_matches_the_committed_comparisons():
     readme = (root / "README.md").read_text()
     assert make_table.readme_block(readme) == make_table.table(root=committed), (
         "README results table is stale: run `python -m experiments.make_table`")
+    doc = (root / "docs" / "results.md").read_text()
+    results = make_table.comparisons(root=committed)
+    for (start, end), body in make_table.doc_blocks(results).items():
+        assert start in doc and make_table.readme_block(doc, start, end) == body, (
+            f"docs/results.md {start} is stale: run `python -m experiments.make_table`")
 
 
 def test_quad2_lookahead_removes_the_input_limit_infeasibility():
