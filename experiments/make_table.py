@@ -26,9 +26,9 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from dsrl_jax.compare import table_rows
 
-from experiments.common import COMMITTED, ENVS, RESULTS, env_dir
+# ``compare`` as experiments.common imports it, so this module follows the package's layout.
+from experiments.common import COMMITTED, ENVS, RESULTS, compare, env_dir
 
 # The README's block: the headline table.
 START, END = "<!-- results-table:start -->", "<!-- results-table:end -->"
@@ -168,7 +168,7 @@ def full(results) -> str:
         runs.append(f"| {res['env']} | {res['seeds']} | {res['episodes']} | {res['rho']:g} | "
                     f"{', '.join(str(e) for e in sorted(episodes)) or '–'} | {trained} | "
                     f"{evaluated} | {seconds / 60:.0f} |")
-        lines += table_rows(res, prefix=f"{res['env']} | ")
+        lines += compare.table_rows(res, prefix=f"{res['env']} | ")
         checks.append(claims(res))
     return ("### Runs\n\n" + "\n".join(runs) + "\n\n### The paper's claim, per env\n\n"
             + "\n".join(checks) + "\n\n### Every shield mode under every shift\n\n"
