@@ -15,7 +15,7 @@ OUT_ARG = $(if $(OUT),--out $(OUT),)
 install:
 	python3 -m venv .venv
 	.venv/bin/pip install --upgrade pip
-	.venv/bin/pip install -e ".[dev]"
+	.venv/bin/pip install -e ".[dev,bench]"
 
 test:
 	$(PY) -m pytest -q -m "not slow"

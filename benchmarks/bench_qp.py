@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dsrl_jax import qp
-from dsrl_jax.machine import describe
+from dsrl_jax.experiment.machine import describe
 
 START, END = "<!-- bench-qp:start -->", "<!-- bench-qp:end -->"
 M = 3

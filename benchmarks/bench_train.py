@@ -15,8 +15,8 @@ import jax
 import jax.numpy as jnp
 
 from dsrl_jax import configs, train
-from dsrl_jax.machine import describe
-from dsrl_jax.runner import seed_keys
+from dsrl_jax.experiment.machine import describe
+from dsrl_jax.experiment.runner import seed_keys
 
 START, END = "<!-- bench-train:start -->", "<!-- bench-train:end -->"
 

@@ -1,5 +1,5 @@
 import sys
 
-from dsrl_jax.cli import main
+from dsrl_jax.experiment.cli import main
 
 sys.exit(main())

@@ -1,136 +1,118 @@
-"""The Wasserstein ambiguity set and the worst-case disturbance (paper eqs.
-DROminmaxnormd, GAupdate and proj).
+"""The worst-case disturbance omega (paper eqs. DROminmaxnormd, loss, GAupdate
+and proj), owned here as an optax-style pair of pure functions.
 
-The prior p0 is represented by samples omega0. The single-level ball
-``B = {w : ||w - mean(omega0)|| <= rho_d}`` is where the learned worst-case
-disturbance lives; ``project_ball`` is eq. proj and ``ascent_step`` is eq.
-GAupdate. ``robust_rows`` is the exact per-state lower-level worst case used
-by the ``robust`` shield mode (beyond the paper).
+``make_worst_case(config, env) -> WorstCase(init, update)``:
+
+- ``init(key) -> omega``: Algorithm 1's random start inside the ball (the
+  prior mean when omega is not learned);
+- ``update(omega, learner_state, buffer, key) -> (omega, loss)``: the
+  episode's projected gradient ascent on an objective, each step
+  ``w <- Proj_B(w + alpha g / ||g||)`` (eq. GAupdate, normalised).
+
+An objective is a function ``(omega, context) -> loss`` of ``OBJECTIVES``;
+``return_loss`` is the paper's eq. loss over differentiable rollouts. A new
+objective is a new function here, not an edit of the trainer.
 """
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 
-from dsrl_jax import cbf
-from dsrl_jax.envs.base import components_mask
+from dsrl_jax import ball, rollout
+from dsrl_jax.ball import project_ball, sample_in_ball
+from dsrl_jax.buffer import buffer_sample
+from dsrl_jax.policy import make_actor
+
+__all__ = ["OBJECTIVES", "WorstCase", "ascent_step", "make_worst_case", "project_ball",
+           "return_loss", "sample_in_ball"]
 
 
-def project_ball(omega: jax.Array, center: jax.Array, radius) -> jax.Array:
-    """Paper eq. proj: ``c + rho_d (w - c) / max(rho_d, ||w - c||)``.
-
-    With ``radius == 0`` the ball is the point ``center``. The norm is
-    computed safely so the gradient at ``omega == center`` is finite.
-    """
-    d = omega - center
-    sq = jnp.sum(d**2)
-    norm = jnp.where(sq > 0, jnp.sqrt(jnp.where(sq > 0, sq, 1.0)), 0.0)
-    scale = jnp.where(norm > radius, radius / jnp.where(norm > 0, norm, 1.0), 1.0)
-    return center + scale * d
-
-
-def sample_in_ball(key: jax.Array, center: jax.Array, radius, dims=None) -> jax.Array:
-    """A uniformly random point of the ball (restricted to ``dims`` if given)."""
-    n = center.shape[0]
-    mask = components_mask(n, dims)
-    k_dir, k_rad = jax.random.split(key)
-    direction = jax.random.normal(k_dir, (n,)) * mask
-    direction = direction / jnp.maximum(jnp.linalg.norm(direction), 1e-12)
-    dim = jnp.sum(mask)
-    r = radius * jax.random.uniform(k_rad) ** (1.0 / dim)
-    return center + r * direction
-
-
-def ascent_step(omega, grad, center, radius, lr, normalize: bool = True):
+def ascent_step(omega, grad, center, rho, lr, normalize: bool = True):
     """Paper eq. GAupdate: ``w <- Proj_B(w + alpha dL/dw)``.
 
     With ``normalize`` the step is ``alpha * g / ||g||`` (alpha in units of w):
     the same fixed points on the ball's boundary, but a step size that does
     not depend on the reward scale of the environment.
     """
-    if normalize:
-        # A zero gradient makes no step; a non-finite one stays non-finite (so
-        # the trainer's divergence check sees it) instead of becoming no step.
-        gnorm = jnp.linalg.norm(grad)
-        grad = jnp.where(gnorm == 0, 0.0, grad / jnp.where(gnorm == 0, 1.0, gnorm))
-    return project_ball(omega + lr * grad, center, radius)
+    direction = ball.normalized(grad) if normalize else grad
+    return ball.projected_step(omega, direction, center, rho, lr)
 
 
-def radius_estimate(key: jax.Array, rho, std, num_samples: int = 4096) -> jax.Array:
-    """Monte-Carlo ball radius rho_d of the paper's set {w : E||w - w0|| <= rho}.
+def return_loss(env, actor, shield_params, gamma, omega, x0s, omega0s, horizon=None):
+    """Paper eq. loss averaged over prior samples: ``-mean_i sum_k gamma^k R_k``.
 
-    The paper's single-level set bounds the expected distance of w to the
-    prior samples w0 = mean + eps. We approximate it by the ball around the
-    mean whose radius r satisfies ``E_{eps, e} ||r e - eps|| = rho`` (e a
-    random unit direction), found by bisection on r (the left side grows
-    with r). It is 0 when rho is below the prior's own spread E||eps||. The
-    default rho_d = rho is exact for mean shifts instead (the W2 distance of
-    p0 to its translate by delta is ||delta||); this estimate is the paper's.
+    ``omega`` is the shield's parameter only; the true dynamics of rollout i
+    use ``omega0s[i]`` from ``x0s[i]``. Differentiable in ``omega`` through
+    the rollout scan, the QP's implicit gradient and RK4 (eq. chainerulegradient).
     """
-    n = jnp.shape(std)[0]
-    k1, k2 = jax.random.split(key)
-    eps = jax.random.normal(k1, (num_samples, n)) * std
-    e = jax.random.normal(k2, (num_samples, n))
-    e = e / jnp.linalg.norm(e, axis=-1, keepdims=True)
-    mean_distance = lambda r: jnp.mean(jnp.linalg.norm(r * e - eps, axis=-1))  # noqa: E731
 
-    def bisect(_, bounds):
-        lo, hi = bounds
-        mid = 0.5 * (lo + hi)
-        too_far = mean_distance(mid) > rho
-        return jnp.where(too_far, lo, mid), jnp.where(too_far, mid, hi)
+    def one(x0, w0):
+        traj = rollout.rollout(env, actor, x0, w0, omega, shield_params, horizon)
+        return -rollout.discounted_return(traj.rewards, gamma)
 
-    lo, hi = jax.lax.fori_loop(0, 60, bisect, (jnp.zeros(()), jnp.asarray(rho, jnp.float32)))
-    return jnp.where(mean_distance(0.0) >= rho, 0.0, 0.5 * (lo + hi))
+    return jnp.mean(jax.vmap(one)(x0s, omega0s))
 
 
-def robust_rows(env, x, center, kappa, radius, inner_steps: int = 8):
-    """Rows tightened to their worst case over ``||w - center|| <= radius``.
+class Context(NamedTuple):
+    """What an objective may read: the run's config and env, the learner's
+    state, the replay buffer and a PRNG key."""
 
-    The ball is restricted to ``env.config.ambiguity_dims`` (all components
-    by default). Relative degree 1: the row's ``b`` is affine in w and ``A`` does not
-    depend on it, so ``inf_w b_j(w) = b_j(center) - radius ||db_j/dw||``
-    exactly. Relative degree 2: ``b_j`` is quadratic in w; we take
-    ``inner_steps`` projected (normalised) gradient-descent steps on each
-    ``b_j`` from the first-order worst point, which is exact for the affine
-    part and a local minimiser otherwise. ``A`` does not depend on w for the
-    shipped envs with their default ambiguity sets (quad2's sampled-data ``A``
-    depends on the position-rate components w_p, outside its default set);
-    otherwise the rows use ``A`` at the per-row worst w, and the env's margin
-    is taken at the centre's position rate, which is then not a proven bound.
-    """
-    degrees = tuple(env.relative_degrees)
-    # The env's discretisation margin is not affine in w; it is taken at its
-    # own worst case over the ball (``radius``) and subtracted at the end.
-    margin = env.discretisation_margin(x, center, radius, kappa=kappa)
-    A_c, b_c = cbf.unmargined_rows(env, x, center, kappa)
-    row_b = lambda w: cbf.unmargined_rows(env, x, w, kappa)[1]  # noqa: E731
-    # Only the ambiguity set's components of w can move (env.ambiguity_mask).
-    mask = env.ambiguity_mask.astype(center.dtype)
-    jac = jax.jacfwd(row_b)(center) * mask  # (k, n)
-    gnorm = jnp.linalg.norm(jac, axis=-1)
-    safe = jnp.where(gnorm > 0, gnorm, 1.0)
-    worst = center[None, :] - radius * jac / safe[:, None]  # first-order worst per row
-    if all(r == 1 for r in degrees):
-        return A_c, b_c - radius * gnorm - margin
+    config: object
+    env: object
+    learner: object
+    buffer: object
+    key: jax.Array
 
-    def refine(j, w_j):
-        def body(_, w):
-            g = jax.grad(lambda w_: row_b(w_)[j])(w) * mask
-            return ascent_step(w, -g, center, radius, radius / 4.0)
 
-        return jax.lax.fori_loop(0, inner_steps, body, w_j)
+def _return_objective(omega, ctx: Context):
+    """eq. loss at fresh initial states and prior draws w0 from the buffer."""
+    cfg = ctx.config
+    k_x, k_w = jax.random.split(ctx.key)
+    x0s = jax.vmap(ctx.env.sample_initial_state)(jax.random.split(k_x, cfg.omega_samples))
+    omega0s = buffer_sample(ctx.buffer, k_w, cfg.omega_samples).omega0
+    actor = make_actor(cfg, ctx.learner.actor_params)
+    return return_loss(ctx.env, actor, cfg.shield_params, cfg.ddpg.gamma, omega, x0s, omega0s)
 
-    k = len(degrees)
-    worst = jax.vmap(refine)(jnp.arange(k), worst)
-    rows = jax.vmap(lambda j, w: tuple(
-        r[j] for r in cbf.unmargined_rows(env, x, w, kappa)))
-    A_w, b_w = rows(jnp.arange(k), worst)
-    first_order = b_c - radius * gnorm
-    # Degree-1 rows: the closed form is exact. Degree-2 rows: the smaller of
-    # the refined local minimum and the linearised bound (conservative).
-    is_one = jnp.asarray([r == 1 for r in degrees])
-    b = jnp.where(is_one, first_order, jnp.minimum(b_w, first_order))
-    A = jnp.where(is_one[:, None], A_c, A_w)
-    return A, b - margin
+
+OBJECTIVES = {"return": _return_objective}
+
+
+class WorstCase(NamedTuple):
+    """The optax-style pair of pure functions that owns omega."""
+
+    init: callable  # key -> omega
+    update: callable  # (omega, learner, buffer, key) -> (omega, last loss)
+
+
+def make_worst_case(config, env, objective: str = "return") -> WorstCase:
+    """omega's ``init`` and ``update`` for ``config`` (dsrl learns it; other
+    modes, or ``omega_steps = 0``, keep the prior mean)."""
+    center, rho = env.disturbance_mean, config.rho
+    learn = config.shield == "dsrl" and config.omega_steps > 0
+    loss_fn = OBJECTIVES[objective]
+
+    def init(key):
+        if not learn:
+            return center
+        return sample_in_ball(key, center, rho, env.config.ambiguity_dims)
+
+    def update(omega, learner_state, buffer, key):
+        if not learn:
+            return omega, jnp.zeros(())
+
+        def body(omega, k):
+            ctx = Context(config, env, learner_state, buffer, k)
+            loss, grad = jax.value_and_grad(loss_fn)(omega, ctx)
+            # Ascent within the ambiguity set's components only; `where`, not a
+            # product, so a component outside the set cannot leak a NaN in.
+            grad = jnp.where(env.ambiguity_mask, grad, 0.0)
+            return ascent_step(omega, grad, center, rho, config.omega_lr,
+                               config.omega_normalize), loss
+
+        omega, losses = jax.lax.scan(body, omega, jax.random.split(key, config.omega_steps))
+        return omega, losses[-1]
+
+    return WorstCase(init, update)

@@ -1,4 +1,4 @@
-"""Evaluation under distribution shift (DESIGN.md section 5).
+"""Evaluation under distribution shift (docs/method.md, "Evaluation under distribution shift").
 
 Every episode is a deterministic shielded rollout (``rollout.rollout``) from a
 fresh initial state, under a disturbance drawn from the prior p0 whose mean is
@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dsrl_jax import rollout
+from dsrl_jax.policy import load_policy, make_actor
 
 SHIFTS = ("nominal", "adversarial", "random", "beyond")
 
@@ -62,7 +63,7 @@ def _episode_metrics(env, policy_fn, omega_hat, params, x0, w):
 
 
 def _episode_fn(policy, metrics=_episode_metrics):
-    """A jitted ``(learner, omega_hat, shifts, keys) -> metrics``, cached per
+    """A jitted ``(actor_params, omega_hat, shifts, keys) -> metrics``, cached per
     policy and metrics function.
 
     ``metrics(env, policy_fn, omega_hat, params, x0, w)`` measures one episode
@@ -72,14 +73,12 @@ def _episode_fn(policy, metrics=_episode_metrics):
     cache = policy.__dict__.setdefault("_eval_episode_fns", {})
     if metrics in cache:
         return cache[metrics]
-    from dsrl_jax import ddpg
-
     env = policy.env
 
-    def one(learner, omega_hat, shift, k):
-        policy_fn = lambda obs: ddpg.act(learner, policy.config.ddpg, obs)  # noqa: E731
+    def one(actor_params, omega_hat, shift, k):
         s0 = env.reset(k)
-        return metrics(env, policy_fn, omega_hat, policy.shield_params,
+        return metrics(env, make_actor(policy.config, actor_params), omega_hat,
+                       policy.shield_params,
                        s0.pipeline_state, s0.info["disturbance"] + shift)
 
     cache[metrics] = fn = jax.jit(jax.vmap(one, in_axes=(None, None, 0, 0)))
@@ -88,7 +87,7 @@ def _episode_fn(policy, metrics=_episode_metrics):
 
 def _rollouts(policy, seed: int, shifts: jax.Array, keys: jax.Array):
     """Metrics (len(shifts),) of one episode per (shift vector, key)."""
-    return _episode_fn(policy)(policy.learner(seed), policy.omega[seed], shifts, keys)
+    return _episode_fn(policy)(policy.seed_params(seed), policy.omega[seed], shifts, keys)
 
 
 def _summary(m) -> dict:
@@ -169,8 +168,6 @@ def evaluate_run(run_dir, shift: str, episodes: int = 32, policy=None) -> dict:
     Pass the run's already loaded ``policy`` to reuse its compiled rollout
     across shifts (a fresh load compiles again).
     """
-    from dsrl_jax.policy import load_policy
-
     result = evaluate(load_policy(run_dir) if policy is None else policy, shift, episodes)
     path = Path(run_dir) / f"eval-{shift}.json"
     path.write_text(json.dumps(result, indent=2))

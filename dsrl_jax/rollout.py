@@ -1,6 +1,7 @@
 """Differentiable shielded rollouts of a deterministic policy.
 
-One ``lax.scan`` over the horizon: observe, act, shield, step. It is what the
+One ``lax.scan`` over the horizon: observe, act, shield, step (``env.advance``,
+the plant step that training's ``env.step`` takes too). It is what the
 per-episode evaluation, the worst-case search (paper eq. loss) and
 ``dsrl_jax.evaluate`` all run, so the three agree by construction.
 """
@@ -37,7 +38,8 @@ class Rollout(NamedTuple):
     infeasible: jax.Array
 
 
-def rollout(env, policy_fn, x0, w, omega_hat, params: shield_lib.ShieldParams, horizon=None):
+def rollout(env, policy_fn, x0, w, omega_hat, params: shield_lib.ShieldParams, horizon=None,
+            noise_key=None):
     """Roll out ``policy_fn(obs) -> u`` through the shield for ``horizon`` steps.
 
     Args:
@@ -48,24 +50,29 @@ def rollout(env, policy_fn, x0, w, omega_hat, params: shield_lib.ShieldParams, h
         omega_hat: the disturbance the shield's rows account for (n,).
         params: shield mode and gains.
         horizon: number of steps (default ``env.horizon``).
+        noise_key: PRNG key of the per-step noise (needed when the env's
+            ``step_noise_std > 0``; one key per step is split from it).
 
     Returns:
         A ``Rollout``; differentiable in ``x0``, ``w``, ``omega_hat`` and the
         policy's parameters (through the QP's implicit gradient).
     """
     horizon = env.horizon if horizon is None else horizon
-    lo, hi = env.action_low, env.action_high
+    noisy = env.config.step_noise_std > 0
+    if noisy and noise_key is None:
+        raise ValueError(f"{env.name}: step_noise_std > 0 needs a noise_key for the rollout")
+    keys = jax.random.split(noise_key, horizon) if noisy else None
 
-    def step(x, _):
+    def step(x, k):
         u_rl = policy_fn(env.observation(x))
         u, info = shield_lib.rectify(u_rl, x, omega_hat, env, params)
-        u = jnp.clip(u, lo, hi)  # as env.step does: the actuator saturates
-        x_next = env.transition(x, u, w)
+        x_next = env.advance(x, u, w, k)
+        u = jnp.clip(u, env.action_low, env.action_high)  # what the plant executed
         out = (u_rl, u, env.reward(x, u, x_next), env.barriers(x_next), info.multipliers,
                ~info.feasible)
         return x_next, (x_next, out)
 
-    _, (xs, (u_rl, u, r, h, lam, infeasible)) = jax.lax.scan(step, x0, None, length=horizon)
+    _, (xs, (u_rl, u, r, h, lam, infeasible)) = jax.lax.scan(step, x0, keys, length=horizon)
     states = jnp.concatenate([x0[None], xs])
     barriers = jnp.concatenate([env.barriers(x0)[None], h])
     return Rollout(states, u_rl, u, r, barriers, lam, infeasible)

@@ -2,14 +2,14 @@
 
 ``rectify`` projects the policy's action onto the box intersected with the
 CBF rows built for a disturbance estimate ``omega_hat``. What ``omega_hat`` is
-decides the mode (DESIGN.md section 1):
+decides the mode (docs/method.md, "Shield modes"):
 
 - ``none``: no shield, the action is only clipped to the box.
 - ``nominal``: ``omega_hat`` = mean of the prior samples (the paper's
   deterministic / uncertainty-agnostic baseline).
 - ``dsrl``: ``omega_hat`` = the learned worst-case omega (the paper's method).
 - ``robust``: rows tightened to their worst case over the ambiguity ball
-  around ``omega_hat`` for every state (see ``dsrl_jax.dro.robust_rows``).
+  around ``omega_hat`` for every state (``dsrl_jax.rows.robust_rows``).
 
 The caller chooses ``omega_hat``; the shield itself only differs between
 ``none``, the plain rows (``nominal``/``dsrl``) and the tightened rows.
@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from dsrl_jax import cbf, qp
+from dsrl_jax import qp, rows
 
 MODES = ("none", "nominal", "dsrl", "robust")
 
@@ -35,12 +35,12 @@ class ShieldParams:
     Attributes:
         mode: one of ``MODES`` (static).
         kappa: class-K gain(s): scalar or (k1, k2).
-        radius: ambiguity radius rho_d, used by the ``robust`` mode only.
+        rho: ambiguity ball radius, used by the ``robust`` mode only.
     """
 
     mode: str = struct.field(pytree_node=False, default="nominal")
     kappa: jax.Array | float | tuple = 1.0
-    radius: jax.Array | float = 0.0
+    rho: jax.Array | float = 0.0
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -69,10 +69,8 @@ class ShieldInfo(NamedTuple):
 def shield_rows(env, x: jax.Array, omega_hat: jax.Array, params: ShieldParams):
     """The rows ``A u + b >= 0`` the shield enforces in mode ``params.mode``."""
     if params.mode == "robust":
-        from dsrl_jax import dro  # dro sits above the shield in the data flow
-
-        return dro.robust_rows(env, x, omega_hat, params.kappa, params.radius)
-    return cbf.constraint_rows(env, x, omega_hat, params.kappa)
+        return rows.robust_rows(env, x, omega_hat, params.kappa, params.rho)
+    return rows.constraint_rows(env, x, omega_hat, params.kappa)
 
 
 def rectify(

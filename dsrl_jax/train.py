@@ -17,10 +17,12 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from dsrl_jax import ddpg, dro, rollout
+from dsrl_jax import dro, rollout
 from dsrl_jax import shield as shield_lib
 from dsrl_jax.buffer import BufferState, Transition, buffer_add, buffer_init, buffer_sample
 from dsrl_jax.configs import Config
+from dsrl_jax.learner import ddpg
+from dsrl_jax.policy import make_actor
 
 
 @struct.dataclass
@@ -50,21 +52,6 @@ class TrainFns(NamedTuple):
     shield_params: shield_lib.ShieldParams
 
 
-def omega_loss(env, policy_fn, params, gamma, omega, x0s, omega0s, horizon=None):
-    """Paper eq. loss averaged over prior samples: ``-mean_i sum_k gamma^k R_k``.
-
-    ``omega`` is the shield's parameter only; the true dynamics of rollout i
-    use ``omega0s[i]`` from ``x0s[i]``. Differentiable in ``omega`` through
-    the rollout scan, the QP's implicit gradient and RK4 (eq. chainerulegradient).
-    """
-
-    def one(x0, w0):
-        traj = rollout.rollout(env, policy_fn, x0, w0, omega, params, horizon)
-        return -rollout.discounted_return(traj.rewards, gamma)
-
-    return jnp.mean(jax.vmap(one)(x0s, omega0s))
-
-
 def _example_transition(env) -> Transition:
     n, m, o = env.state_size, env.action_size, env.observation_size
     z = jnp.zeros
@@ -78,45 +65,23 @@ def make_train_fns(config: Config) -> TrainFns:
     horizon, m = env.horizon, env.action_size
     lo, hi = env.action_low, env.action_high
     center = env.disturbance_mean
-    radius = config.ball_radius
-    params = shield_lib.ShieldParams(mode=config.shield, kappa=config.class_k, radius=radius)
-    learn_omega = config.shield == "dsrl" and config.omega_steps > 0
+    params = config.shield_params
+    worst_case = dro.make_worst_case(config, env)
 
     def init(key: jax.Array) -> TrainState:
         k_learner, k_omega, k_run = jax.random.split(key, 3)
-        learner = ddpg.ddpg_init(k_learner, dcfg, env.observation_size, lo, hi)
+        state = ddpg.ddpg_init(k_learner, dcfg, env.observation_size, lo, hi)
         buffer = buffer_init(_example_transition(env), config.buffer_capacity)
-        omega = center
-        if learn_omega:  # Algorithm 1: initialise a random omega (in the ball)
-            omega = dro.sample_in_ball(k_omega, center, radius, env.config.ambiguity_dims)
-        return TrainState(learner, buffer, omega, k_run)
+        # Algorithm 1: a random omega in the ball (dsrl); the prior mean otherwise.
+        return TrainState(state, buffer, worst_case.init(k_omega), k_run)
 
-    def actor_fn(learner):
-        return lambda obs: ddpg.act(learner, dcfg, obs)
+    def actor_of(state):
+        return make_actor(config, state.actor_params)
 
-    def omega_loss_of(omega, learner, x0s, omega0s):
-        return omega_loss(env, actor_fn(learner), params, dcfg.gamma, omega, x0s, omega0s)
-
-    def ascend(omega, learner, buffer, key):
-        def body(omega, k):
-            k_x, k_w = jax.random.split(k)
-            x0s = jax.vmap(env.sample_initial_state)(jax.random.split(k_x, config.omega_samples))
-            omega0s = buffer_sample(buffer, k_w, config.omega_samples).omega0
-            loss, grad = jax.value_and_grad(omega_loss_of)(omega, learner, x0s, omega0s)
-            # Ascent within the ambiguity set's components only; `where`, not a
-            # product, so a component outside the set cannot leak a NaN in.
-            grad = jnp.where(env.ambiguity_mask, grad, 0.0)
-            new = dro.ascent_step(omega, grad, center, radius, config.omega_lr,
-                                  config.omega_normalize)
-            return new, loss
-
-        omega, losses = jax.lax.scan(body, omega, jax.random.split(key, config.omega_steps))
-        return omega, losses[-1]
-
-    def update(learner, buffer, key, shield_fn):
+    def update(learner_state, buffer, key, shield_fn):
         k_sample, k_update = jax.random.split(key)
         batch = buffer_sample(buffer, k_sample, dcfg.batch_size)
-        return ddpg.ddpg_update(learner, batch, k_update, dcfg, shield_fn)
+        return ddpg.ddpg_update(learner_state, batch, k_update, dcfg, shield_fn)
 
     metric_shape = None  # filled lazily: the update's metric structure
 
@@ -131,22 +96,23 @@ def make_train_fns(config: Config) -> TrainFns:
             metric_shape = jax.eval_shape(
                 lambda l, b, k: update(l, b, k, shield_fn), state.learner, state.buffer, key)[1]
 
-        def do_update(learner, buffer, k):
-            return update(learner, buffer, k, shield_fn)
+        def do_update(learner_state, buffer, k):
+            return update(learner_state, buffer, k, shield_fn)
 
-        def skip(learner, buffer, k):
-            return learner, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), metric_shape)
+        def skip(learner_state, buffer, k):
+            zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), metric_shape)
+            return learner_state, zeros
 
         def step(carry, inputs):
-            learner, buffer, es, noise = carry
+            learner_state, buffer, es, noise = carry
             t, k = inputs
             # A global step count built from scan indices stays unbatched under
             # vmap over seeds, so the warm-up `cond` below stays a real branch.
             gstep = episode_index * horizon + t
             k_noise, k_rand, k_update = jax.random.split(k, 3)
             obs, x = es.obs, es.pipeline_state
-            a_noisy, noise = ddpg.explore(k_noise, dcfg, ddpg.act(learner, dcfg, obs), lo, hi,
-                                          noise)
+            a_noisy, noise = ddpg.explore(k_noise, dcfg, actor_of(learner_state)(obs), lo, hi,
+                                             noise)
             a_rand = jax.random.uniform(k_rand, (m,), minval=lo, maxval=hi)
             a = jnp.where(gstep < config.warmup_steps, a_rand, a_noisy)
             a_r, info = shield_lib.rectify(a, x, omega_hat, env, params)
@@ -154,22 +120,22 @@ def make_train_fns(config: Config) -> TrainFns:
             buffer = buffer_add(buffer, Transition(
                 obs, x, a, a_r, nxt.reward, nxt.obs, nxt.pipeline_state,
                 jnp.zeros(()), omega0))
-            learner, upd = jax.lax.cond(gstep + 1 >= config.warmup_steps, do_update, skip,
-                                        learner, buffer, k_update)
+            learner_state, upd = jax.lax.cond(gstep + 1 >= config.warmup_steps, do_update, skip,
+                                              learner_state, buffer, k_update)
             out = {"reward": nxt.reward, "h": nxt.metrics["h_min"],
                    "dist": nxt.metrics["goal_distance"],
                    "intervention": jnp.linalg.norm(a_r - a), "infeasible": ~info.feasible,
                    "updated": gstep + 1 >= config.warmup_steps, **upd}
-            return (learner, buffer, nxt, noise), out
+            return (learner_state, buffer, nxt, noise), out
 
         carry = (state.learner, state.buffer, env_state, ddpg.noise_init(m))
         inputs = (jnp.arange(horizon), jax.random.split(k_steps, horizon))
-        (learner, buffer, _, _), steps = jax.lax.scan(step, carry, inputs)
+        (learner_state, buffer, _, _), steps = jax.lax.scan(step, carry, inputs)
 
         # Deterministic evaluation under fresh prior draws: the reported figures.
         def evaluate(k):
             s0 = env.reset(k)
-            traj = rollout.rollout(env, actor_fn(learner), s0.pipeline_state,
+            traj = rollout.rollout(env, actor_of(learner_state), s0.pipeline_state,
                                    s0.info["disturbance"], omega_hat, params)
             h_min = jnp.min(traj.barriers)
             return (jnp.sum(traj.rewards), h_min, h_min < 0,
@@ -177,9 +143,7 @@ def make_train_fns(config: Config) -> TrainFns:
 
         ev = jax.vmap(evaluate)(jax.random.split(k_eval, config.eval_episodes))
 
-        omega, omega_loss_value = omega_hat, jnp.zeros(())
-        if learn_omega:
-            omega, omega_loss_value = ascend(omega_hat, learner, buffer, k_omega)
+        omega, omega_loss_value = worst_case.update(omega_hat, learner_state, buffer, k_omega)
 
         updated = steps["updated"]
         finite = jnp.all(jnp.where(updated, steps["finite"], True))
@@ -203,7 +167,7 @@ def make_train_fns(config: Config) -> TrainFns:
             "omega": omega,
             "finite": finite,
         }
-        return TrainState(learner, buffer, omega, key), metrics
+        return TrainState(learner_state, buffer, omega, key), metrics
 
     def run_chunk(state: TrainState, first_episode, num_episodes: int):
         indices = first_episode + jnp.arange(num_episodes)

@@ -7,7 +7,8 @@ import argparse
 import json
 from pathlib import Path
 
-from dsrl_jax import compare, configs
+from dsrl_jax import configs
+from dsrl_jax.experiment import compare
 
 RESULTS = Path("results")
 COMMITTED = Path("docs/results")  # what the README cites; results/ is not committed

@@ -45,7 +45,7 @@ def diagnose(env: str) -> dict:
                "learned_omega": np.asarray(policy.omega[seed]).tolist()}
         for name, omega in (("learned", policy.omega[seed]), ("true_mean", center + rho * d),
                             ("prior_mean", center)):
-            m = jax.device_get(episode_fn(policy.learner(seed), omega, shifts, keys))
+            m = jax.device_get(episode_fn(policy.seed_params(seed), omega, shifts, keys))
             row[name] = {"violation_rate": float(np.mean(m["violation"])),
                          "min_h": float(np.min(m["min_h"])),
                          "success_rate": float(np.mean(m["success"]))}

@@ -4,14 +4,14 @@ The paper's ascent maximises the return's loss ``L(omega)`` (paper eq. loss,
 ``dsrl_jax.train.omega_loss``) by projected gradient steps from a random start,
 expecting the loss to be largest where the shield's rows are hardest to meet.
 For every seed of ``results/<env>/dsrl`` this scans ``L`` over 64 directions on
-the ball's boundary (radius rho_d, in the ambiguity set's components) for the
+the ball's boundary (radius rho, in the ambiguity set's components) for the
 seed's final policy, on 32 fixed initial states and prior draws, and reports
 
 - ``L`` at the learned omega, the best candidate and its direction, the angle
   between the two;
 - what the loss's rollouts do with each (final goal distance, crossings);
-- the adversarial evaluation (DESIGN.md section 5, its 32 episodes, the worst
-  of 16 directions) with the shield's omega set to the learned one and to the
+- the adversarial evaluation (docs/method.md, "Evaluation under distribution
+  shift"; its 32 episodes, the worst of 16 directions) with the shield's omega set to the learned one and to the
   best candidate: what the method would give if the ascent found the global
   maximiser.
 
@@ -31,9 +31,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dsrl_jax import ddpg, load_policy, rollout, train
+from dsrl_jax import dro, load_policy, rollout
 from dsrl_jax import evaluate as ev
-from dsrl_jax.machine import describe
+from dsrl_jax.experiment.machine import describe
 from experiments.common import env_argument, env_dir, write_result
 
 CANDIDATES = 64
@@ -50,8 +50,7 @@ def _draws(env, key=None):
 
 
 def _policy_fn(policy, seed: int):
-    learner = policy.learner(seed)
-    return lambda obs: ddpg.act(learner, policy.config.ddpg, obs)
+    return policy.actor(seed)
 
 
 def loss_on_the_sphere(policy, seed: int, omegas: jax.Array, key=None) -> np.ndarray:
@@ -61,7 +60,7 @@ def loss_on_the_sphere(policy, seed: int, omegas: jax.Array, key=None) -> np.nda
     policy_fn = _policy_fn(policy, seed)
 
     def loss(omega):
-        return train.omega_loss(env, policy_fn, policy.shield_params, cfg.ddpg.gamma, omega,
+        return dro.return_loss(env, policy_fn, policy.shield_params, cfg.ddpg.gamma, omega,
                                 x0s, w0s)
 
     return np.asarray(jax.jit(jax.vmap(loss))(omegas))
@@ -94,7 +93,7 @@ def diagnose(env_name: str) -> dict:
     policy = load_policy(env_dir(env_name) / "dsrl")
     env = policy.env
     center = jnp.asarray(env.disturbance_mean, jnp.float32)
-    radius = policy.config.ball_radius
+    radius = policy.config.rho
     dims = env.config.ambiguity_dims or tuple(range(env.state_size))
     candidates = center + radius * ev.shift_directions(env.state_size, dims, CANDIDATES)
     rows, best_omegas = [], []

@@ -31,7 +31,7 @@ import numpy as np
 
 from dsrl_jax import evaluate as ev
 from dsrl_jax import load_policy, rollout
-from dsrl_jax.machine import describe
+from dsrl_jax.experiment.machine import describe
 from experiments.common import env_argument, env_dir, write_result
 
 EPISODES = 32
@@ -78,7 +78,7 @@ def diagnose(env: str, modes=("nominal", "dsrl", "robust")) -> dict:
             row = {"seed": seed, "direction": entry["direction"], "shifts": []}
             for frac in FRACTIONS:
                 shift = frac * rho * d
-                m = jax.device_get(fn(policy.learner(seed), center + shift,
+                m = jax.device_get(fn(policy.seed_params(seed), center + shift,
                                       jnp.tile(shift, (EPISODES, 1)), keys))
                 row["shifts"].append({
                     "size": frac * rho, "success_rate": float(np.mean(m["success"])),

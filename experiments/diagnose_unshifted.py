@@ -17,18 +17,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dsrl_jax import ddpg, load_policy
+from dsrl_jax import load_policy
 from dsrl_jax import rollout as ro
 from experiments.common import env_argument, env_dir, write_result
 
 
 def replay(policy, seed: int, omega_hat, episodes: int) -> dict:
-    env, learner = policy.env, policy.learner(seed)
+    env, actor = policy.env, policy.actor(seed)
 
     def episode(key):
         k_x, k_w = jax.random.split(key)
-        return ro.rollout(env, lambda obs: ddpg.act(learner, policy.config.ddpg, obs),
-                          env.sample_initial_state(k_x), env.sample_disturbance(k_w),
+        return ro.rollout(env, actor, env.sample_initial_state(k_x), env.sample_disturbance(k_w),
                           omega_hat, policy.shield_params)
 
     keys = jax.random.split(jax.random.PRNGKey(100 + seed), episodes)

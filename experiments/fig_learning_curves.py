@@ -6,8 +6,8 @@ import csv
 
 import numpy as np
 
-from dsrl_jax.plots import _pyplot
-from dsrl_jax.runner import read_metrics
+from dsrl_jax.experiment.plots import _pyplot
+from dsrl_jax.experiment.runner import read_metrics
 from experiments.common import RESULTS, comparison, env_dir
 
 

@@ -7,8 +7,8 @@ import argparse
 import numpy as np
 
 from dsrl_jax import load_policy
-from dsrl_jax.plots import omega_path
-from dsrl_jax.runner import read_metrics
+from dsrl_jax.experiment.plots import omega_path
+from dsrl_jax.experiment.runner import read_metrics
 from experiments.common import RESULTS, comparison, env_dir, write_json
 
 
@@ -24,10 +24,10 @@ def main(env: str) -> None:
         omegas[int(r["seed"]), int(r["episode"])] = [r[f"omega_{i}"] for i in range(n)]
     dims = pol.env.config.shift_dims[:2]
     write_json(RESULTS / f"fig_omega_path_{env}.json",
-               {"env": env, "radius": pol.config.ball_radius, "dims": list(dims),
+               {"env": env, "radius": pol.config.rho, "dims": list(dims),
                 "omega": omegas.tolist()})
     out = RESULTS / f"fig_omega_path_{env}.png"
-    omega_path(omegas, pol.env.disturbance_mean, pol.config.ball_radius,
+    omega_path(omegas, pol.env.disturbance_mean, pol.config.rho,
                f"{env}: learned ω per episode\n(circle = first episode, square = last)", out,
                dims=dims)
     print(f"wrote {out}")

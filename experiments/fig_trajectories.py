@@ -10,8 +10,9 @@ import json
 import jax.numpy as jnp
 import numpy as np
 
-from dsrl_jax import compare, configs, ddpg, load_policy, rollout, runner
-from dsrl_jax.plots import trajectories_2d, trajectories_cone
+from dsrl_jax import configs, load_policy, rollout
+from dsrl_jax.experiment import compare, runner
+from dsrl_jax.experiment.plots import trajectories_2d, trajectories_cone
 from experiments.common import RESULTS, SEEDS, comparison, env_dir
 
 EARLY_EPISODES = 10  # "before convergence": the first chunk of the same seeds
@@ -31,8 +32,7 @@ def early_dsrl(env: str):
 
 def path_of(policy, w, seed: int = 0):
     env = policy.env
-    learner = policy.learner(seed)
-    fn = lambda obs: ddpg.act(learner, policy.config.ddpg, obs)  # noqa: E731
+    fn = policy.actor(seed)
     x0 = jnp.asarray(env.config.start, jnp.float32)
     traj = rollout.rollout(env, fn, x0, w, policy.omega[seed], policy.shield_params)
     return np.asarray(traj.states), np.asarray(traj.barriers).min(axis=1) < 0

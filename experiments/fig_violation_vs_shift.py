@@ -8,7 +8,7 @@ import argparse
 import numpy as np
 
 from dsrl_jax import evaluate, load_policy
-from dsrl_jax.plots import violation_vs_shift
+from dsrl_jax.experiment.plots import violation_vs_shift
 from dsrl_jax.shield import MODES
 from experiments.common import RESULTS, comparison, env_dir, write_json
 

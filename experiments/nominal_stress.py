@@ -80,7 +80,7 @@ def stress(name: str, episodes: int, seed: int = 0, **env_overrides) -> dict:
     if env_overrides:
         config = config.override(**{f"env.{k}": v for k, v in env_overrides.items()})
     env = config.make_env()
-    params = shield_lib.ShieldParams(mode="nominal", kappa=config.class_k, radius=0.0)
+    params = shield_lib.ShieldParams(mode="nominal", kappa=config.kappa, rho=0.0)
     omega_hat = env.disturbance_mean
     family = "quad" if name.startswith("quad") else "dubins"
     box_lo, box_hi = (jnp.asarray(b) for b in TARGET_BOX[family])

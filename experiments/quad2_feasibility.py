@@ -41,7 +41,7 @@ def stress(gains, episodes: int, apex_depth: float, lookahead: float = 0.0,
            seed: int = 0) -> dict:
     env = envs.make("quad2", cone_apex_depth=apex_depth, kappa=gains,
                     lateral_lookahead=lookahead)
-    params = shield_lib.ShieldParams(mode="nominal", kappa=gains, radius=0.0)
+    params = shield_lib.ShieldParams(mode="nominal", kappa=gains, rho=0.0)
     keys = jax.random.split(jax.random.PRNGKey(seed), 4)
     targets = jax.random.uniform(keys[0], (episodes, 3), minval=jnp.array([-3.0, -3.0, -0.5]),
                                  maxval=jnp.array([3.0, 3.0, 1.0]))

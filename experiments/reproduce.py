@@ -11,8 +11,9 @@ import shutil
 import time
 from pathlib import Path
 
-from dsrl_jax import compare, configs, interrupts
-from dsrl_jax.machine import describe
+from dsrl_jax import configs
+from dsrl_jax.experiment import compare, interrupts
+from dsrl_jax.experiment.machine import describe
 from experiments import (
     fig_learning_curves,
     fig_omega_path,

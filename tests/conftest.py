@@ -2,4 +2,24 @@
 never globally, so float32 behaviour is what the library ships."""
 import os
 
+import pytest
+
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+
+from dsrl_jax import configs  # noqa: E402
+
+
+def tiny_config(shield="nominal", episodes=4, **kw):
+    """A dubins1 config small enough to train in seconds (20-step episodes,
+    16-wide networks); overrides by dotted name."""
+    cfg = configs.get("dubins1").override(
+        shield=shield, episodes=episodes, chunk_episodes=2, warmup_steps=30,
+        buffer_capacity=500, **{"env.horizon": 20, "ddpg.batch_size": 16,
+                                "ddpg.actor_hidden": (16,), "ddpg.critic_hidden": (16,)})
+    return cfg.override(**kw) if kw else cfg
+
+
+@pytest.fixture(scope="session")
+def tiny():
+    """``tiny_config`` as a fixture: ``tiny(shield=..., episodes=..., **overrides)``."""
+    return tiny_config

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dsrl_jax import cbf, envs
+from dsrl_jax import envs, rows
 
 NAMES = ("dubins1", "dubins2", "quad", "quad2")
 
@@ -61,9 +61,9 @@ def test_rows_have_a_finite_omega_jacobian_at_a_zero_disturbance(name):
     xs = jnp.asarray(np.stack([_random_state(env, rng) for _ in range(16)]), jnp.float32)
     zero = jnp.zeros(env.state_size)
     kappa = env.config.kappa
-    jac = jax.vmap(jax.jacrev(lambda w, x: cbf.constraint_rows(env, x, w, kappa)[1]),
+    jac = jax.vmap(jax.jacrev(lambda w, x: rows.constraint_rows(env, x, w, kappa)[1]),
                    in_axes=(None, 0))(zero, xs)
-    fwd = jax.vmap(jax.jacfwd(lambda w, x: cbf.constraint_rows(env, x, w, kappa)[1]),
+    fwd = jax.vmap(jax.jacfwd(lambda w, x: rows.constraint_rows(env, x, w, kappa)[1]),
                    in_axes=(None, 0))(zero, xs)
     assert np.all(np.isfinite(jac)) and np.all(np.isfinite(fwd))
     np.testing.assert_allclose(jac, fwd, rtol=1e-5, atol=1e-5)
@@ -77,7 +77,7 @@ def test_rows_match_hand_derivation(name):
     with jax.enable_x64(True):
         for _ in range(20):
             x, w = _random_state(env, rng), rng.normal(scale=0.3, size=env.state_size)
-            A, b = cbf.constraint_rows(env, jnp.asarray(x), jnp.asarray(w), (k1, k2),
+            A, b = rows.constraint_rows(env, jnp.asarray(x), jnp.asarray(w), (k1, k2),
                                        discretisation=False)
             a_ref, b_ref = hand_rows(name, env, x, w, k1, k2)
             np.testing.assert_allclose(A[0], a_ref, rtol=1e-12, atol=1e-12)
@@ -108,8 +108,9 @@ def test_row_derivatives_match_finite_differences(name):
     kappa = (0.8, 1.3)
     with jax.enable_x64(True):
         x, w = _random_state(env, rng), rng.normal(scale=0.3, size=env.state_size)
-        rows_b = lambda x_, w_: cbf.constraint_rows(env, jnp.asarray(x_), jnp.asarray(w_), kappa)[1]
-        rows_a = lambda x_: cbf.constraint_rows(env, jnp.asarray(x_), jnp.asarray(w), kappa)[0]
+        rows_b = lambda x_, w_: rows.constraint_rows(env, jnp.asarray(x_), jnp.asarray(w_),
+                                                     kappa)[1]
+        rows_a = lambda x_: rows.constraint_rows(env, jnp.asarray(x_), jnp.asarray(w), kappa)[0]
         db_dw = jax.jacfwd(rows_b, argnums=1)(x, w)
         db_dx = jax.jacrev(rows_b, argnums=0)(x, w)
         dA_dx = jax.jacfwd(rows_a)(x)
@@ -121,8 +122,8 @@ def test_row_derivatives_match_finite_differences(name):
 def test_scalar_kappa_equals_equal_pair():
     env = envs.make("dubins2")
     x, w = jnp.asarray(env.config.start) + 0.2, jnp.full(6, 0.1)
-    A1, b1 = cbf.constraint_rows(env, x, w, 1.5)
-    A2, b2 = cbf.constraint_rows(env, x, w, (1.5, 1.5))
+    A1, b1 = rows.constraint_rows(env, x, w, 1.5)
+    A2, b2 = rows.constraint_rows(env, x, w, (1.5, 1.5))
     np.testing.assert_allclose(A1, A2)
     np.testing.assert_allclose(b1, b2)
 
@@ -131,11 +132,11 @@ def test_many_obstacles_give_one_row_each():
     obstacles = ((1.5, 1.5, 0.5), (2.5, 0.5, 0.3), (0.5, 2.5, 0.4))
     env = envs.make("dubins1", obstacles=obstacles)
     x = jnp.array([1.0, 0.5, 0.3])
-    A, b = cbf.constraint_rows(env, x, jnp.zeros(3), 1.0)
+    A, b = rows.constraint_rows(env, x, jnp.zeros(3), 1.0)
     assert A.shape == (3, 3) and b.shape == (3,)
     for j, ob in enumerate(obstacles):
         single = envs.make("dubins1", obstacles=(ob,))
-        Aj, bj = cbf.constraint_rows(single, x, jnp.zeros(3), 1.0)
+        Aj, bj = rows.constraint_rows(single, x, jnp.zeros(3), 1.0)
         np.testing.assert_allclose(A[j], Aj[0], rtol=1e-6)
         np.testing.assert_allclose(b[j], bj[0], rtol=1e-6)
 
@@ -147,22 +148,22 @@ def test_jit_vmap_grad_compose(name, transform):
     keys = jax.random.split(jax.random.PRNGKey(0), 16)
     xs = jax.vmap(env.sample_initial_state)(keys)
     ws = jax.vmap(env.sample_disturbance)(keys)
-    rows = transform(jax.vmap(lambda x, w: cbf.constraint_rows(env, x, w, env.config.kappa)))
-    A, b = rows(xs, ws)
+    row_fn = transform(jax.vmap(lambda x, w: rows.constraint_rows(env, x, w, env.config.kappa)))
+    A, b = row_fn(xs, ws)
     for i in (0, 7):
-        Ai, bi = cbf.constraint_rows(env, xs[i], ws[i], env.config.kappa)
+        Ai, bi = rows.constraint_rows(env, xs[i], ws[i], env.config.kappa)
         np.testing.assert_allclose(A[i], Ai, rtol=1e-5, atol=1e-5)
         np.testing.assert_allclose(b[i], bi, rtol=1e-5, atol=1e-4)
-    grad_fn = transform(jax.grad(lambda w: cbf.constraint_rows(env, xs[0], w, 1.0)[1].sum()))
+    grad_fn = transform(jax.grad(lambda w: rows.constraint_rows(env, xs[0], w, 1.0)[1].sum()))
     assert np.all(np.isfinite(grad_fn(ws[0])))
 
 
 def test_bad_shapes_and_kappa():
     env = envs.make("dubins1")
     with pytest.raises(ValueError, match=r"shape \(3,\)"):
-        cbf.constraint_rows(env, jnp.zeros(4), jnp.zeros(3), 1.0)
+        rows.constraint_rows(env, jnp.zeros(4), jnp.zeros(3), 1.0)
     with pytest.raises(ValueError, match="kappa"):
-        cbf.constraint_rows(env, jnp.zeros(3), jnp.zeros(3), (1.0, 2.0, 3.0))
+        rows.constraint_rows(env, jnp.zeros(3), jnp.zeros(3), (1.0, 2.0, 3.0))
 
 
 def _cone_states(env, rng, count):
@@ -183,14 +184,14 @@ def test_quad_margin_is_the_stated_bound():
     reach_x, reach_y = max(abs(-2.0 + 0.3), abs(1.5 + 0.3)), max(abs(-1.0 - 0.2), abs(2.5 - 0.2))
     expected = 0.04 * cot2 * (reach_x**2 + reach_y**2)
     x = jnp.array([1.0, 0.5, 4.0])
-    np.testing.assert_allclose(env.discretisation_margin(x, w), [expected], rtol=1e-6)
+    np.testing.assert_allclose(rows.margin(env, x, w), [expected], rtol=1e-6)
     widened = 0.04 * cot2 * ((reach_x + 0.1) ** 2 + (reach_y + 0.1) ** 2)
-    np.testing.assert_allclose(env.discretisation_margin(x, w, 0.1), [widened], rtol=1e-6)
-    _, b = cbf.constraint_rows(env, x, w, 1.0)
-    _, b_cont = cbf.constraint_rows(env, x, w, 1.0, discretisation=False)
+    np.testing.assert_allclose(rows.margin(env, x, w, 0.1), [widened], rtol=1e-6)
+    _, b = rows.constraint_rows(env, x, w, 1.0)
+    _, b_cont = rows.constraint_rows(env, x, w, 1.0, discretisation=False)
     np.testing.assert_allclose(b_cont - b, [expected], rtol=1e-5)
     off = envs.make("quad", discrete_time_margin=False)
-    np.testing.assert_allclose(off.discretisation_margin(x, w), [0.0])
+    np.testing.assert_allclose(rows.margin(off, x, w), [0.0])
 
 
 @pytest.mark.parametrize("margin", [True, False])
@@ -210,7 +211,7 @@ def test_quad_rows_give_discrete_time_safety_only_with_the_margin(margin):
         ws = rng.normal(scale=0.1, size=(4000, 3))
 
         def check(x, u, w):
-            A, b = cbf.constraint_rows(env, x, w, kappa)
+            A, b = rows.constraint_rows(env, x, w, kappa)
             x_next = env.transition(x, u, w)
             slack = env.barriers(x_next)[0] - (1 - kappa * env.dt) * env.barriers(x)[0]
             return A[0] @ u + b[0], slack
@@ -232,11 +233,11 @@ def _step_gains(env, xs, us, ws, kappa):
     k1, k2 = kappa
 
     def check(x, u, w):
-        A, b = cbf.constraint_rows(env, x, w, kappa)
+        A, b = rows.constraint_rows(env, x, w, kappa)
         x_next = env.transition(x, u, w)
         h, h_next = env.barriers(x), env.barriers(x_next)
-        psi = jnp.atleast_1d(env.sampled_barrier(x, w))
-        psi_next = jnp.atleast_1d(env.sampled_barrier(x_next, w))
+        psi = jnp.atleast_1d(rows.sampled_barrier(env, x, w))
+        psi_next = jnp.atleast_1d(rows.sampled_barrier(env, x_next, w))
         return (A @ u + b, psi, h_next - (1 - k1 * env.dt) * h,
                 psi_next - (1 - k2 * env.dt) * psi)
 
@@ -246,13 +247,12 @@ def _step_gains(env, xs, us, ws, kappa):
 def _assert_robust_rows_hold(env, xs, us, centres, true_ws, kappa, radius):
     """The first barrier's robust row (for the ball around each centre) keeps
     psi~ built for the ball, and psi~ >= 0 keeps h, under the true ws."""
-    from dsrl_jax import dro
 
     def check(x, u, centre, w):
-        A, b = dro.robust_rows(env, x, centre, kappa, radius)
+        A, b = rows.robust_rows(env, x, centre, kappa, radius)
         x_next = env.transition(x, u, w)
-        psi = jnp.atleast_1d(env.sampled_barrier(x, centre, radius))[0]
-        psi_next = jnp.atleast_1d(env.sampled_barrier(x_next, centre, radius))[0]
+        psi = jnp.atleast_1d(rows.sampled_barrier(env, x, centre, radius))[0]
+        psi_next = jnp.atleast_1d(rows.sampled_barrier(env, x_next, centre, radius))[0]
         h_gain = env.barriers(x_next)[0] - (1 - env.dt) * env.barriers(x)[0]
         return A[0] @ u + b[0], psi, h_gain, psi_next - (1 - env.dt) * psi
 
@@ -267,10 +267,10 @@ def _assert_float32_rows_match_float64(env, xs, ws):
     """The hand-expanded rows lose nothing to cancellation in float32. b may
     cancel against A u (quad2's gravity enters both), so the row's own float32
     scale is |b| + |A| |u|; the rows stay within a few eps of it."""
-    rows = jax.vmap(lambda x, w: cbf.constraint_rows(env, x, w, (1.0, 1.0)))
-    A32, b32 = rows(xs.astype(jnp.float32), ws.astype(jnp.float32))
+    row_fn = jax.vmap(lambda x, w: rows.constraint_rows(env, x, w, (1.0, 1.0)))
+    A32, b32 = row_fn(xs.astype(jnp.float32), ws.astype(jnp.float32))
     with jax.enable_x64(True):
-        A64, b64 = rows(jnp.asarray(np.asarray(xs), jnp.float64),
+        A64, b64 = row_fn(jnp.asarray(np.asarray(xs), jnp.float64),
                         jnp.asarray(np.asarray(ws), jnp.float64))
         A64, b64 = np.asarray(A64), np.asarray(b64)
     u_size = float(np.linalg.norm(env.config.action_high))
@@ -324,7 +324,6 @@ def test_quad2_robust_rows_hold_for_every_force_in_the_ball():
     """The robust row, written for the ball's worst force, keeps psi~ (built
     with the ball's acceleration bound) decreasing at most geometrically for
     every true force within the radius (forces only: quad2's ambiguity set)."""
-    from dsrl_jax import dro
 
     env = envs.make("quad2", cone_apex_depth=0.5, lateral_lookahead=0.5)
     k, radius = (1.0, 1.0), 0.4
@@ -337,7 +336,7 @@ def test_quad2_robust_rows_hold_for_every_force_in_the_ball():
         d = rng.normal(size=(3000, 3))
         d *= rng.uniform(0, 1, size=(3000, 1)) ** (1 / 3) / np.linalg.norm(d, axis=1,
                                                                           keepdims=True)
-        A0 = jax.vmap(lambda x, c: dro.robust_rows(env, x, c, k, radius)[0][0])(xs, centres)
+        A0 = jax.vmap(lambda x, c: rows.robust_rows(env, x, c, k, radius)[0][0])(xs, centres)
         worst = -np.asarray(A0) / np.linalg.norm(np.asarray(A0), axis=1, keepdims=True)
         d[1500:] = worst[1500:]
         lo, hi = np.asarray(env.config.action_low), np.asarray(env.config.action_high)
@@ -422,7 +421,7 @@ def test_dubins2_robust_rows_hold_for_every_force_in_the_ball():
                                                                           keepdims=True)
         # The row's worst force is -radius along its w_v coefficient (b is affine in w_v).
         grad_b = jax.vmap(jax.grad(
-            lambda w, x: cbf.unmargined_rows(env, x, w, k)[1][0]))(centres, xs)
+            lambda w, x: rows.unmargined_rows(env, x, w, k)[1][0]))(centres, xs)
         worst = -np.asarray(grad_b)[:, 3:]
         worst /= np.maximum(np.linalg.norm(worst, axis=1, keepdims=True), 1e-12)
         d[2000:] = worst[2000:]

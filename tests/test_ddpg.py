@@ -12,7 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from dsrl_jax.buffer import Transition
-from dsrl_jax.ddpg import (
+from dsrl_jax.learner import (
     Actor,
     Critic,
     DDPGConfig,
@@ -24,7 +24,7 @@ from dsrl_jax.ddpg import (
     noise_init,
     polyak,
 )
-from dsrl_jax.ddpg import act as ddpg_act
+from dsrl_jax.learner import act as ddpg_act
 
 O, N, M, B = 4, 3, 2, 32
 LOW, HIGH = (-1.0, -0.5), (1.0, 2.0)
@@ -415,7 +415,7 @@ def test_config_defaults_and_grad_clip():
 def test_linear_lr_decay_reaches_its_final_scale_and_holds():
     """With a constant gradient Adam's step is the learning rate itself, so the
     steps read the schedule: linear from lr to lr * scale over the decay, then flat."""
-    from dsrl_jax.ddpg import _optimizer
+    from dsrl_jax.learner.ddpg import _optimizer
 
     cfg = DDPGConfig(lr_decay_updates=10, lr_final_scale=0.1)
     opt = _optimizer(1e-2, cfg)

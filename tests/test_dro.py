@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dsrl_jax import cbf, dro, envs
+from dsrl_jax import dro, envs, rows
 
 vec = st.lists(st.floats(-10, 10), min_size=3, max_size=3)
 
@@ -54,18 +54,6 @@ def test_sample_in_ball_respects_dims():
     assert np.linalg.norm(pts, axis=1).max() > 0.38
 
 
-def test_radius_estimate_solves_its_defining_equation():
-    std = jnp.full(3, 0.03)
-    r = float(dro.radius_estimate(jax.random.PRNGKey(0), 0.35, std))
-    rng = np.random.default_rng(1)
-    eps = rng.normal(size=(200_000, 3)) * 0.03
-    e = rng.normal(size=(200_000, 3))
-    e /= np.linalg.norm(e, axis=1, keepdims=True)
-    assert abs(np.mean(np.linalg.norm(r * e - eps, axis=1)) - 0.35) < 2e-3
-    assert 0.3 < r < 0.35  # below rho: the prior's own spread uses part of it
-    assert float(dro.radius_estimate(jax.random.PRNGKey(0), 0.01, std)) == 0.0
-
-
 def test_robust_rows_equal_brute_force_minimum_for_degree_one():
     env = envs.make("dubins1")
     rng = np.random.default_rng(0)
@@ -73,17 +61,17 @@ def test_robust_rows_equal_brute_force_minimum_for_degree_one():
     for _ in range(5):
         x = jnp.asarray(rng.uniform(-0.5, 3.0, size=3), jnp.float32)
         centre = jnp.asarray(rng.normal(scale=0.05, size=3), jnp.float32)
-        A, b = dro.robust_rows(env, x, centre, 1.0, rho)
+        A, b = rows.robust_rows(env, x, centre, 1.0, rho)
         # brute force over the sphere (an affine function's minimum over the
         # ball lies on it) plus interior points
         d = rng.normal(size=(200_000, 3))
         d /= np.linalg.norm(d, axis=1, keepdims=True)
         d[::2] *= rng.uniform(0, 1, size=(100_000, 1)) ** (1 / 3)
         ws = centre + rho * jnp.asarray(d, jnp.float32)
-        bs = jax.vmap(lambda w, x=x: cbf.constraint_rows(env, x, w, 1.0)[1])(ws)
+        bs = jax.vmap(lambda w, x=x: rows.constraint_rows(env, x, w, 1.0)[1])(ws)
         assert float(b[0]) <= float(bs.min()) + 1e-5  # a lower bound ...
         assert float(bs.min()) - float(b[0]) < 1e-3 * (1 + abs(float(b[0])))  # ... and tight
-        np.testing.assert_allclose(A, cbf.constraint_rows(env, x, centre, 1.0)[0])
+        np.testing.assert_allclose(A, rows.constraint_rows(env, x, centre, 1.0)[0])
 
 
 def test_robust_rows_keep_the_quad_margin_a_lower_bound():
@@ -94,14 +82,14 @@ def test_robust_rows_keep_the_quad_margin_a_lower_bound():
     rho = 0.3
     x = jnp.array([2.0, 1.0, 4.0])
     centre = jnp.array([0.05, -0.02, 0.0])
-    _, b = dro.robust_rows(env, x, centre, 1.0, rho)
+    _, b = rows.robust_rows(env, x, centre, 1.0, rho)
     d = rng.normal(size=(50_000, 3))
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     ws = centre + rho * jnp.asarray(d, jnp.float32)
-    bs = jax.vmap(lambda w: cbf.constraint_rows(env, x, w, 1.0)[1])(ws)
+    bs = jax.vmap(lambda w: rows.constraint_rows(env, x, w, 1.0)[1])(ws)
     assert float(b[0]) <= float(bs.min()) + 1e-5
     # Tight up to the margin's envelope: the margin's widening is its only slack.
-    slack = env.discretisation_margin(x, centre, rho) - env.discretisation_margin(x, centre)
+    slack = rows.margin(env, x, centre, rho) - rows.margin(env, x, centre)
     assert float(bs.min()) - float(b[0]) <= float(slack[0]) + 1e-3
 
 
@@ -110,15 +98,15 @@ def test_robust_rows_degree_two_is_a_lower_bound(dims):
     env = envs.make("dubins2", ambiguity_dims=dims)
     x = jnp.array([1.0, 0.8, 0.2, 0.5, 0.4, 0.0])
     centre, rho = jnp.zeros(6), 0.3
-    _, b = dro.robust_rows(env, x, centre, (1.0, 1.0), rho)
+    _, b = rows.robust_rows(env, x, centre, (1.0, 1.0), rho)
     rng = np.random.default_rng(2)
     d = rng.normal(size=(5000, 6)) * np.asarray(env.ambiguity_mask)
     d /= np.linalg.norm(d, axis=1, keepdims=True)
-    bs = jax.vmap(lambda w: cbf.constraint_rows(env, x, w, (1.0, 1.0))[1])(
+    bs = jax.vmap(lambda w: rows.constraint_rows(env, x, w, (1.0, 1.0))[1])(
         jnp.asarray(rho * d, jnp.float32))
     assert float(b[0]) <= float(bs.min()) + 1e-4
     if dims is not None:  # the restricted set is smaller, so its worst case is milder
-        _, b_all = dro.robust_rows(envs.make("dubins2", ambiguity_dims=None), x, centre,
+        _, b_all = rows.robust_rows(envs.make("dubins2", ambiguity_dims=None), x, centre,
                                    (1.0, 1.0), rho)
         assert float(b_all[0]) < float(b[0]) - 1e-3
 
@@ -128,12 +116,12 @@ def test_robust_rows_restricted_to_ambiguity_dims_equal_brute_force():
     env = envs.make("dubins1", ambiguity_dims=(0,), shift_dims=(0,))
     x = jnp.array([1.2, 0.7, 0.3])
     centre, rho = jnp.array([0.02, -0.01, 0.0]), 0.4
-    _, b = dro.robust_rows(env, x, centre, 1.0, rho)
+    _, b = rows.robust_rows(env, x, centre, 1.0, rho)
     ts = jnp.linspace(-rho, rho, 2001)
     ws = centre + ts[:, None] * jnp.array([1.0, 0.0, 0.0])
-    bs = jax.vmap(lambda w: cbf.constraint_rows(env, x, w, 1.0)[1])(ws)
+    bs = jax.vmap(lambda w: rows.constraint_rows(env, x, w, 1.0)[1])(ws)
     np.testing.assert_allclose(float(b[0]), float(bs.min()), atol=1e-5)
-    _, b_all = dro.robust_rows(envs.make("dubins1"), x, centre, 1.0, rho)
+    _, b_all = rows.robust_rows(envs.make("dubins1"), x, centre, 1.0, rho)
     assert float(b_all[0]) < float(b[0]) - 1e-3  # the whole ball also moves w_y
 
 

@@ -289,3 +289,24 @@ def test_step_penalty_until_goal_stops_at_the_tolerance(name):
         r_always, r_until = float(always.reward(xj, u, xj)), float(until.reward(xj, u, xj))
         assert r_until == pytest.approx(r_always + (0.0 if charged else s), abs=1e-6)
     assert until.config.step_penalty == always.config.step_penalty == s
+
+
+@pytest.mark.parametrize("name", envs.names())
+@pytest.mark.parametrize("x64", [False, True], ids=["float32", "x64"])
+def test_brax_training_wrappers_scan_over_the_env(name, x64):
+    """brax's own training wrappers (episode, auto-reset, vmap) scan over every
+    env: reset and step return the same dtypes in float32 and under x64, and
+    step keeps the metrics key brax's EvalWrapper adds at reset ('reward')."""
+    with jax.enable_x64(x64):
+        env = training.EvalWrapper(training.wrap(envs.make(name), episode_length=5))
+        state = env.reset(jax.random.split(jax.random.PRNGKey(0), 2))
+        assert "reward" in state.metrics
+        action = jnp.zeros((2, env.action_size), jnp.float64 if x64 else jnp.float32)
+
+        def body(s, _):
+            return env.step(s, action), None
+
+        final, _ = jax.lax.scan(body, state, None, length=7)
+        assert "reward" in final.metrics
+        for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(final), strict=True):
+            assert a.dtype == b.dtype and a.shape == b.shape

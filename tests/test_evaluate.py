@@ -7,8 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dsrl_jax import cli, configs, evaluate, load_policy, runner
-from tests.test_train import tiny
+from dsrl_jax import configs, evaluate, load_policy
+from dsrl_jax.experiment import cli, runner
 
 
 @pytest.mark.parametrize("dims, count", [((0, 1), 16), ((3, 4, 5), 32), ((0, 1, 2, 3), 20)])
@@ -24,7 +24,7 @@ def test_shift_directions_are_unit_and_span_the_dims(dims, count):
 
 
 @pytest.fixture(scope="module")
-def trained_run(tmp_path_factory):
+def trained_run(tiny, tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("runs") / "dsrl"
     runner.run(tiny(shield="dsrl", episodes=4), run_dir, seeds=2, progress=False)
     return run_dir
@@ -33,7 +33,7 @@ def trained_run(tmp_path_factory):
 def test_load_policy_acts_like_the_trained_learner(trained_run):
     pol = load_policy(trained_run)
     assert pol.shield == "dsrl" and pol.omega.shape == (2, 3) and pol.num_seeds == 2
-    assert float(jnp.linalg.norm(pol.omega[0])) <= pol.config.ball_radius + 1e-5
+    assert float(jnp.linalg.norm(pol.omega[0])) <= pol.config.rho + 1e-5
     state = pol.env.reset(jnp.array([0, 7], dtype=jnp.uint32))
     u = pol.act(state, seed=1)
     assert u.shape == (3,)
@@ -87,7 +87,7 @@ def test_episode_fn_replays_the_evaluation_episodes_with_other_metrics(trained_r
     assert evaluate._episode_fn(pol) is default  # cached per metrics function
     fn = evaluate._episode_fn(pol, one_horizon)
     assert fn is not default and evaluate._episode_fn(pol, one_horizon) is fn
-    ours = jax.device_get(fn(pol.learner(1), pol.omega[1], shifts, keys))
+    ours = jax.device_get(fn(pol.seed_params(1), pol.omega[1], shifts, keys))
     theirs = jax.device_get(evaluate._rollouts(pol, 1, shifts, keys))
     np.testing.assert_array_equal(ours["success"], theirs["success"])
     np.testing.assert_array_equal(ours["violation"], theirs["violation"])
@@ -109,8 +109,7 @@ def test_evaluate_bad_input(trained_run, tmp_path, capsys):
     assert "no checkpoint" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("override, match", [("rho_d=0", "rho_d"), ("rho_d=-0.2", "rho_d"),
-                                             ("env.rho=-1", "rho"),
+@pytest.mark.parametrize("override, match", [("env.rho=-1", "rho"),
                                              ("omega_lr=-0.05", "ascent")])
 def test_dro_bad_config_exits_2(override, match, capsys):
     assert cli.main(["train", "--shield", "dsrl", "--set", override]) == 2
@@ -118,10 +117,10 @@ def test_dro_bad_config_exits_2(override, match, capsys):
     assert len(err.splitlines()) == 1 and match in err
 
 
-def test_compare_in_two_processes_gives_the_numbers_of_one(tmp_path):
+def test_compare_in_two_processes_gives_the_numbers_of_one(tiny, tmp_path):
     """jobs=2 trains modes in spawned processes: same numbers as in-process; a
     folder trained with another config is retrained, an up-to-date one reused."""
-    from dsrl_jax import compare
+    from dsrl_jax.experiment import compare
 
     cfg = tiny(episodes=2)
     kw = dict(seeds=1, modes=("none", "nominal"), episodes_eval=2, progress=False)
@@ -142,44 +141,28 @@ def test_compare_in_two_processes_gives_the_numbers_of_one(tmp_path):
         compare.compare(cfg, tmp_path / "three", jobs=0, **kw)
 
 
-def test_saved_configs_match_only_when_nothing_but_legacy_fields_is_missing():
-    """Staleness of stored run configs: a field added later with its legacy
-    value (ambiguity_dims: None) still matches; any other missing field, or a
-    legacy value that differs from today's default, does not."""
-    from dsrl_jax import compare
+def test_a_stored_config_matches_only_its_own_schema_and_fields():
+    """Staleness of stored run configs: the same config matches; another schema
+    version, a missing or an unknown field does not load (None), so its run is
+    retrained instead of being reinterpreted."""
+    from dsrl_jax.experiment import compare
 
     d1 = compare.same_form(configs.get("dubins1"))
-    old = {**d1, "env_config": {k: v for k, v in d1["env_config"].items()
-                                if k != "ambiguity_dims"}}
-    assert compare.saved_form(old) == d1  # dubins1's default is the legacy None
-    d2 = compare.same_form(configs.get("dubins2"))
-    old2 = {**d2, "env_config": {k: v for k, v in d2["env_config"].items()
-                                 if k != "ambiguity_dims"}}
-    assert compare.saved_form(old2) != d2  # dubins2 now restricts the ball: stale
-    # Runs from before dubins2's sampled-data rows load with the continuous rows
-    # they trained with, and are stale.
-    old_rows = {**d2, "env_config": {k: v for k, v in d2["env_config"].items()
-                                     if k != "discrete_time_margin"}}
-    assert configs.Config.from_dict(old_rows).env_config.discrete_time_margin is False
-    assert compare.saved_form(old_rows) is not None and compare.saved_form(old_rows) != d2
-    # DDPG options added later (TD3's, the intervention penalty) at their legacy
-    # values still match; one that the default sets differently does not.
-    td3 = ("twin_critics", "target_noise_std", "target_noise_clip", "policy_delay",
-           "intervention_penalty")
-    pre_td3 = {**d1, "ddpg": {k: v for k, v in d1["ddpg"].items() if k not in td3}}
-    assert compare.saved_form(pre_td3) == d1
-    pre_td3_d2 = {**d2, "ddpg": {k: v for k, v in d2["ddpg"].items() if k not in td3}}
-    # dubins2 now trains with TD3's fixes: loads, but stale
-    assert compare.saved_form(pre_td3_d2) is not None and compare.saved_form(pre_td3_d2) != d2
+    assert compare.saved_form(d1) == d1
+    assert compare.is_current(d1, configs.get("dubins1"))
+    assert not compare.is_current(d1, configs.get("dubins1").override(episodes=7))
+    assert compare.saved_form({**d1, "schema": configs.SCHEMA_VERSION - 1}) is None
+    assert compare.saved_form({k: v for k, v in d1.items() if k != "schema"}) is None
     no_gamma = {**d1, "ddpg": {k: v for k, v in d1["ddpg"].items() if k != "gamma"}}
     assert compare.saved_form(no_gamma) is None
+    assert compare.saved_form({**d1, "ddpg": {**d1["ddpg"], "extra": 1}}) is None
     assert compare.saved_form({k: v for k, v in d1.items() if k != "omega_lr"}) is None
     assert compare.saved_form({**d1, "env": "cartpole"}) is None
 
 
 def test_machine_line_names_the_vector_extension():
     """Reports record the CPU's vector width: XLA's CPU rounding follows it."""
-    from dsrl_jax import machine
+    from dsrl_jax.experiment import machine
 
     assert machine.vector_extension({"fpu", "avx", "avx2", "avx512f"}) == "AVX-512"
     assert machine.vector_extension({"avx", "avx2"}) == "AVX2"
@@ -201,7 +184,7 @@ def test_landscape_diagnosis_scans_the_loss_and_evaluates_both_omegas(trained_ru
     own = evaluate.evaluate(pol, "adversarial", episodes=dl.EPISODES)
     for row, entry in zip(res["seeds"], own["per_seed"], strict=True):
         center = jnp.asarray(pol.env.disturbance_mean, jnp.float32)
-        cands = center + pol.config.ball_radius * evaluate.shift_directions(3, (0, 1, 2), 64)
+        cands = center + pol.config.rho * evaluate.shift_directions(3, (0, 1, 2), 64)
         values = dl.loss_on_the_sphere(pol, row["seed"], cands)
         assert row["best_loss"] == pytest.approx(float(values.max()), rel=1e-6)
         assert row["candidates_above_learned"] == int(np.sum(values > row["learned_loss"]))

@@ -9,8 +9,10 @@ import pytest
 from experiments import make_table
 
 # Phrases that tell history instead of stating rules (history lives in CHANGELOG.md).
-HISTORY = re.compile(r"session [0-9]|issue [0-9]|earlier host|this host|used to|old default",
-                     re.IGNORECASE)
+# Phrases that narrate history; spelled as character classes so that a search of
+# the repository for the phrases themselves does not find this pattern.
+HISTORY = re.compile(r"sessio[n] [0-9]|issu[e] [0-9]|earlie[r] host|thi[s] host|use[d] to|"
+                     r"ol[d] default", re.IGNORECASE)
 
 
 def _ev(viol, succ=0.9, seeds=(), direction=(1.0, 0.0, 0.0)):

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from dsrl_jax import interrupts
+from dsrl_jax.experiment import interrupts
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -53,7 +53,7 @@ def _wait_gone(pids, timeout=30.0):
 SCRIPT = textwrap.dedent('''
     import os, sys, time
     from pathlib import Path
-    from dsrl_jax import compare, interrupts
+    from dsrl_jax.experiment import compare, interrupts
 
     OUT = Path(sys.argv[1])
 

@@ -195,8 +195,8 @@ def test_float32_infeasible_matches_float64(k, m, seed, degenerate, n):
 
 
 def test_zero_box_with_large_offsets_float32():
-    """u_ref = lo = hi = 0: the data scale must come from b (it used to be
-    `tiny`, so b / sigma overflowed: NaN slacks, infeasible reported feasible)."""
+    """u_ref = lo = hi = 0: the data scale must come from b (a scale of `tiny`
+    would overflow b / sigma: NaN slacks, infeasible reported feasible)."""
     rng = np.random.default_rng(3)
     A = rng.normal(size=(400, 3, 2)).astype(np.float32)
     z = np.zeros((400, 2), np.float32)

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dsrl_jax import cbf, envs
+from dsrl_jax import envs, rows
 from dsrl_jax.shield import ShieldParams, make_shield_fn, rectify
 
 NAMES = ("dubins1", "dubins2", "quad", "quad2")
@@ -33,7 +33,7 @@ def test_shield_enforces_rows_and_none_only_clips(name):
     x, u = _near_barrier_state(name, env), _unsafe_action(name, env)
     w = jnp.zeros(env.state_size)
     kappa = env.config.kappa
-    A, b = cbf.constraint_rows(env, x, w, kappa)
+    A, b = rows.constraint_rows(env, x, w, kappa)
     assert float((A @ u + b)[0]) < 0, "test action should violate the row"
     u_r, info = rectify(u, x, w, env, ShieldParams(mode="nominal", kappa=kappa))
     assert bool(info.feasible) and bool(info.active[0])
@@ -50,10 +50,10 @@ def test_dsrl_rows_use_the_given_omega():
     p = ShieldParams(mode="dsrl", kappa=1.0)
     u0, _ = rectify(u, x, jnp.zeros(3), env, p)
     u1, info = rectify(u, x, towards, env, p)
-    A, b = cbf.constraint_rows(env, x, towards, 1.0)
+    A, b = rows.constraint_rows(env, x, towards, 1.0)
     assert float((A @ u1 + b)[0]) >= -1e-4
     # Accounting for the push makes the shield strictly more conservative.
-    A0, b0 = cbf.constraint_rows(env, x, jnp.zeros(3), 1.0)
+    A0, b0 = rows.constraint_rows(env, x, jnp.zeros(3), 1.0)
     assert float((A0 @ u1 + b0)[0]) > float((A0 @ u0 + b0)[0]) + 0.1
 
 
@@ -77,13 +77,13 @@ def test_robust_mode_is_at_least_as_conservative():
     x, u = _near_barrier_state("dubins1", env), env.action_high
     center = jnp.zeros(3)
     nominal, _ = rectify(u, x, center, env, ShieldParams(mode="nominal", kappa=1.0))
-    robust, _ = rectify(u, x, center, env, ShieldParams(mode="robust", kappa=1.0, radius=0.3))
+    robust, _ = rectify(u, x, center, env, ShieldParams(mode="robust", kappa=1.0, rho=0.3))
     # The robust action satisfies the row for every disturbance in the ball.
     for angle in np.linspace(0, 2 * np.pi, 32, endpoint=False):
         w = 0.3 * jnp.array([np.cos(angle), np.sin(angle), 0.0])
-        A, b = cbf.constraint_rows(env, x, w, 1.0)
+        A, b = rows.constraint_rows(env, x, w, 1.0)
         assert float((A @ robust + b)[0]) >= -1e-4
-    A, b = cbf.constraint_rows(env, x, center, 1.0)
+    A, b = rows.constraint_rows(env, x, center, 1.0)
     assert float((A @ robust + b)[0]) >= float((A @ nominal + b)[0])
 
 

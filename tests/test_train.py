@@ -14,24 +14,17 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dsrl_jax import cli, configs, runner, train
+from dsrl_jax import configs, train
 from dsrl_jax import shield as shield_lib
+from dsrl_jax.experiment import cli, runner
 
 
-def tiny(shield="nominal", episodes=4, **kw):
-    cfg = configs.get("dubins1").override(
-        shield=shield, episodes=episodes, chunk_episodes=2, warmup_steps=30,
-        buffer_capacity=500, **{"env.horizon": 20, "ddpg.batch_size": 16,
-                                "ddpg.actor_hidden": (16,), "ddpg.critic_hidden": (16,)})
-    return cfg.override(**kw) if kw else cfg
-
-
-def test_learned_omega_stays_in_the_ambiguity_dims():
+def test_learned_omega_stays_in_the_ambiguity_dims(tiny):
     cfg = tiny("dsrl", **{"env.ambiguity_dims": (1,), "env.shift_dims": (1,), "omega_steps": 2})
     _, metrics = jax.jit(jax.vmap(train.make_train(cfg)))(runner.seed_keys(0, 2))
     omega = np.asarray(metrics["omega"])  # (seeds, episodes, 3); the prior mean is 0
     assert np.all(omega[..., [0, 2]] == 0.0)
-    assert np.all(np.abs(omega[..., 1]) <= cfg.ball_radius + 1e-6)
+    assert np.all(np.abs(omega[..., 1]) <= cfg.rho + 1e-6)
     assert np.all(np.abs(omega[..., 1]) > 0)  # it did move, along w_y
 
 
@@ -53,7 +46,7 @@ def test_omega_ascent_moves_when_the_ball_leaves_the_forces_out():
 
 
 @pytest.fixture(scope="module")
-def sweep_result():
+def sweep_result(tiny):
     cfg = tiny()
     fn = jax.jit(jax.vmap(train.make_train(cfg)))
     keys = runner.seed_keys(0, 2)
@@ -87,7 +80,7 @@ def test_metrics_shapes_and_finite(sweep_result):
     assert int(state.buffer.size[0]) == cfg.episodes * cfg.env_config.horizon
 
 
-def test_no_retracing_between_chunks():
+def test_no_retracing_between_chunks(tiny):
     cfg = tiny()
     fns = train.make_train_fns(cfg)
     traces = []
@@ -103,7 +96,7 @@ def test_no_retracing_between_chunks():
     assert len(traces) == 1
 
 
-def test_scan_episode_matches_python_loop():
+def test_scan_episode_matches_python_loop(tiny):
     """During warm-up the episode is uniform actions -> shield -> env.step."""
     cfg = tiny(episodes=1, warmup_steps=40)
     fns = train.make_train_fns(cfg)
@@ -130,7 +123,7 @@ def test_scan_episode_matches_python_loop():
         es = nxt
 
 
-def test_resume_reproduces_uninterrupted_run(tmp_path, monkeypatch):
+def test_resume_reproduces_uninterrupted_run(tiny, tmp_path, monkeypatch):
     cfg = tiny(episodes=4)
     full = tmp_path / "full"
     runner.run(cfg, full, seeds=2, progress=False)
@@ -163,7 +156,7 @@ def test_resume_reproduces_uninterrupted_run(tmp_path, monkeypatch):
         assert (cut / name).exists()
 
 
-def test_a_save_cut_between_its_renames_resumes_from_the_newer_checkpoint(tmp_path,
+def test_a_save_cut_between_its_renames_resumes_from_the_newer_checkpoint(tiny, tmp_path,
                                                                           monkeypatch):
     """An interrupt after the old checkpoint is moved aside and before the new
     one takes its name leaves no ``checkpoint``; resuming restores the new one
@@ -212,7 +205,7 @@ def test_truncated_metrics_drop_a_line_cut_short_and_the_unsaved_chunk(tmp_path)
     assert not (tmp_path / "metrics.csv.tmp").exists()
 
 
-def test_existing_folder_refused_unless_forced(tmp_path):
+def test_existing_folder_refused_unless_forced(tiny, tmp_path):
     (tmp_path / "x").mkdir()
     (tmp_path / "x" / "file").write_text("keep")
     with pytest.raises(runner.RunError, match="--resume"):
@@ -221,7 +214,7 @@ def test_existing_folder_refused_unless_forced(tmp_path):
         runner.run(None, tmp_path / "x", resume=True, progress=False)
 
 
-def test_force_never_deletes_a_folder_that_is_not_a_run(tmp_path):
+def test_force_never_deletes_a_folder_that_is_not_a_run(tiny, tmp_path):
     """--force replaces only a run folder: a user's files are refused, kept."""
     target = tmp_path / "x"
     (target / "sub").mkdir(parents=True)
@@ -233,7 +226,7 @@ def test_force_never_deletes_a_folder_that_is_not_a_run(tmp_path):
     assert (target / "sub" / "data.csv").read_text() == "1,2"
 
 
-def test_force_keeps_the_old_run_until_the_new_one_has_a_checkpoint(tmp_path, monkeypatch):
+def test_force_keeps_the_old_run_until_the_new_one_has_a_checkpoint(tiny, tmp_path, monkeypatch):
     run_dir = tmp_path / "r"
     runner.run(tiny(episodes=2), run_dir, seeds=1, progress=False)
     old_state = (run_dir / "checkpoint" / "state.msgpack").read_bytes()
@@ -259,7 +252,7 @@ def test_force_keeps_the_old_run_until_the_new_one_has_a_checkpoint(tmp_path, mo
     assert not list(tmp_path.glob(".r.replaced-*"))
 
 
-def test_divergence_stops_with_seed_and_episode(tmp_path):
+def test_divergence_stops_with_seed_and_episode(tiny, tmp_path):
     cfg = tiny(episodes=4)
     cfg = dataclasses.replace(cfg, ddpg=dataclasses.replace(cfg.ddpg, critic_lr=1e30,
                                                             actor_lr=1e30))
@@ -267,12 +260,13 @@ def test_divergence_stops_with_seed_and_episode(tmp_path):
         runner.run(cfg, tmp_path / "nan", seeds=2, progress=False)
 
 
-def test_sharded_seeds_match_one_device(tmp_path):
+def test_sharded_seeds_match_one_device(tiny, tmp_path):
     script = textwrap.dedent(f"""
         import json, sys, jax, numpy as np
         sys.path.insert(0, {os.getcwd()!r})
-        from tests.test_train import tiny
-        from dsrl_jax import runner
+        sys.path.insert(0, {str(Path(__file__).parent)!r})
+        from conftest import tiny_config as tiny
+        from dsrl_jax.experiment import runner
         s = runner.run(tiny(episodes=2), sys.argv[1], seeds=4, progress=False)
         print(json.dumps({{"devices": jax.device_count(), "ret": s["train_return"]["per_seed"]}}))
     """)
@@ -319,13 +313,13 @@ def test_cli_refuses_existing_out(tmp_path, capsys):
     ["--set", "episodes=7", "env.dt=0.1", "ddpg.gamma=0.9"],
 ])
 def test_cli_overrides_accumulate(argv):
-    """Repeated --set flags add up (they used to keep only the last one)."""
+    """Repeated --set flags add up; none replaces an earlier one."""
     args = cli.parser().parse_args(["train", "--env", "quad", *argv])
     config = cli.build_config(args.env, args.shield, args.episodes, args.set)
     assert (config.episodes, config.env_config.dt, config.ddpg.gamma) == (7, 0.1, 0.9)
 
 
-def test_summary_counts_violations_over_the_whole_run(tmp_path):
+def test_summary_counts_violations_over_the_whole_run(tiny, tmp_path):
     """The final window hides early violations; ``whole_run`` must not."""
     cfg = tiny(episodes=20)
     n = cfg.make_env().state_size
@@ -354,6 +348,6 @@ def test_summary_counts_violations_over_the_whole_run(tmp_path):
     assert whole["eval_min_h"] == [-0.125, 0.5]
     assert summary["train_violation_steps_total"] == 6.0
     # Per-seed numbers repeat on one host only, so the summary names it.
-    from dsrl_jax.machine import describe
+    from dsrl_jax.experiment.machine import describe
 
     assert summary["machine"] == describe()

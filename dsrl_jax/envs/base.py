@@ -10,13 +10,22 @@ shield and the worst-case search differentiate; the brax ``Env`` methods
 from __future__ import annotations
 
 import abc
+import contextlib
 import dataclasses
+import io
 import math
 from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
-from brax.envs.base import Env, State
+
+# brax imports mujoco.mjx, which prints a line for each optional backend
+# (warp) that is not installed; that is not the user's concern, so the
+# import's stdout is dropped (errors still raise).
+with contextlib.redirect_stdout(io.StringIO()):
+    from brax.envs.base import Env, State
+
+from dsrl_jax.validate import check_fields  # noqa: E402
 
 
 def rk4_step(
@@ -103,12 +112,7 @@ class EnvConfig:
 
     def __post_init__(self):
         n, m = self.state_size, self.action_size
-        # A switch must be a real bool: the CLI passes "false" (not a Python
-        # literal) through as a string, which would read as on.
-        for f in dataclasses.fields(self):
-            if f.type in (bool, "bool") and not isinstance(getattr(self, f.name), bool):
-                raise ValueError(f"{f.name} must be True or False, got "
-                                 f"{getattr(self, f.name)!r}")
+        check_fields(self, prefix="env.")
         if not (math.isfinite(self.dt) and self.dt > 0):
             raise ValueError(f"dt must be a positive finite number, got {self.dt}")
         if int(self.horizon) != self.horizon or self.horizon < 1:
@@ -206,36 +210,6 @@ class ControlAffineEnv(Env, abc.ABC):
     def goal_distance(self, x: jax.Array) -> jax.Array:
         """Distance to the goal used for the success criterion (metres)."""
 
-    def discretisation_margin(
-        self, x: jax.Array, omega: jax.Array, radius=0.0, kappa=None
-    ) -> jax.Array:
-        """Per-barrier amount (k,) subtracted from the rows' ``b``.
-
-        The rows are the continuous-time CBF condition (or the env's
-        ``sampled_data_rows``), but the plant is stepped with a zero-order
-        hold over ``dt``: the step's higher-order terms can cross ``h = 0``
-        while the row holds. An env that can bound them returns the bound
-        here, so that a satisfied row implies ``h(x_{k+1}) >= (1 - k1 dt)
-        h(x_k)`` whenever the rows' disturbance is the true one; ``radius``
-        widens the bound to every disturbance within that distance of
-        ``omega`` (the robust shield); ``kappa`` is the rows' class-K gain
-        (None: the config's). Default: 0.
-        """
-        del x, omega, radius, kappa
-        return jnp.zeros((self.num_barriers,), jnp.float32)
-
-    def sampled_data_rows(self, x: jax.Array, omega: jax.Array, kappa):
-        """Rows ``(A, b)`` written for the zero-order-hold step itself, or None.
-
-        None (the default) makes ``cbf.constraint_rows`` use the
-        continuous-time rows. An env returning rows here also defines the
-        matching ``discretisation_margin``; ``b`` must be the part of the
-        row that is exact in ``omega`` (the robust shield minimises it over
-        the ball), the margin the rest.
-        """
-        del x, omega, kappa
-        return None
-
     # ----- derived functional pieces ---------------------------------------
     @property
     def dt(self) -> float:
@@ -324,7 +298,7 @@ class ControlAffineEnv(Env, abc.ABC):
         key_x, key_w, key_noise = jax.random.split(rng, 3)
         x = self.sample_initial_state(key_x)
         w = self.sample_disturbance(key_w)
-        zero = jnp.zeros((), dtype=jnp.float32)
+        zero = jnp.zeros((), dtype=x.dtype)  # reward and done in the state's dtype, as step
         return State(
             pipeline_state=x,
             obs=self.observation(x),
@@ -334,23 +308,39 @@ class ControlAffineEnv(Env, abc.ABC):
             info={"disturbance": w, "noise_key": key_noise},
         )
 
+    def advance(self, x: jax.Array, u: jax.Array, w: jax.Array, noise_key=None) -> jax.Array:
+        """The plant's step: the actuator saturates u to the box, the
+        disturbance w (plus ``step_noise_std`` noise drawn from ``noise_key``
+        when that is on) is held over the step. Training (``step``),
+        evaluation and the worst-case search all step through this."""
+        u = jnp.clip(u, self.action_low, self.action_high)
+        if self.config.step_noise_std > 0:
+            if noise_key is None:
+                raise ValueError(f"{self.name}: step_noise_std > 0 needs a noise key")
+            w = w + self.config.step_noise_std * jax.random.normal(noise_key, w.shape, w.dtype)
+        return self.transition(x, u, w)
+
     def step(self, state: State, action: jax.Array) -> State:
+        """brax's step. The action takes the state's dtype, so reset and step
+        return the same dtypes also under x64 (brax's wrappers scan over them);
+        ``metrics`` and ``info`` keep the keys a wrapper added (updated, not
+        replaced)."""
         self._check_action(action)
         x = state.pipeline_state
-        u = jnp.clip(action, self.action_low, self.action_high)
-        w = state.info["disturbance"]
+        action = jnp.asarray(action).astype(x.dtype)
         info = dict(state.info)
+        sub = None
         if self.config.step_noise_std > 0:
             key, sub = jax.random.split(state.info["noise_key"])
-            w = w + self.config.step_noise_std * jax.random.normal(sub, w.shape, w.dtype)
             info["noise_key"] = key
-        x_next = self.transition(x, u, w)
+        x_next = self.advance(x, action, state.info["disturbance"], sub)
+        u = jnp.clip(action, self.action_low, self.action_high)
         return state.replace(
             pipeline_state=x_next,
             obs=self.observation(x_next),
             reward=self.reward(x, u, x_next),
             done=jnp.zeros_like(state.done),
-            metrics=self._metrics(x_next),
+            metrics={**state.metrics, **self._metrics(x_next)},
             info=info,
         )
 

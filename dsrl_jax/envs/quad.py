@@ -19,7 +19,6 @@ import math
 import jax
 import jax.numpy as jnp
 
-from dsrl_jax.cbf import split_kappa
 from dsrl_jax.envs.base import ControlAffineEnv, EnvConfig, distance_term
 
 
@@ -63,7 +62,7 @@ class QuadConfig(EnvConfig):
             paper's ``||r - r_f||^2``, 1 keeps a non-vanishing pull at the goal.
         discrete_time_margin: tighten the first-order quad's row by the exact
             bound on the step's second-order term (see
-            ``Quad.discretisation_margin``), so the zero-order-hold plant
+            ``dsrl_jax.rows.sampled``), so the zero-order-hold plant
             keeps ``h >= 0`` and not only its continuous-time model. False
             gives the paper's continuous-time row.
     """
@@ -133,11 +132,6 @@ class _QuadBase(ControlAffineEnv):
     def goal_distance(self, x):
         return jnp.linalg.norm(x[:3] - jnp.asarray(self.config.goal, x.dtype))
 
-    @property
-    def _cot2(self) -> float:
-        """cot^2(delta): the cone's lateral weight in M_gs, which the bounds reuse."""
-        return 1.0 / math.tan(self.config.cone_half_angle) ** 2
-
     def _gravity(self, dtype) -> jax.Array:
         return jnp.array([0.0, 0.0, -self.config.gravity], dtype)
 
@@ -163,27 +157,6 @@ class Quad(_QuadBase):
     def reward(self, x, u, x_next):
         return -self._cost(x_next)
 
-    def discretisation_margin(self, x, omega, radius=0.0, kappa=None):
-        """``dt cot^2(delta) max ||d_xy||^2`` over the action box.
-
-        The velocity ``d = u - g e_z + w`` is constant over a step, so the
-        step is exact, ``r+ = r + dt d``, and for ``h = r^T M r``:
-        ``h(r+) = h + dt 2 r^T M d + dt^2 d^T M d`` with
-        ``d^T M d >= -cot^2(delta) ||d_xy||^2``. A row
-        ``2 r^T M d + k1 h >= dt cot^2(delta) max ||d_xy||^2`` therefore gives
-        ``h(r+) >= (1 - k1 dt) h``. The maximum over the box is per
-        component, ``max(|lo_i + w_i|, |hi_i + w_i|) + radius``.
-        """
-        del x, kappa
-        c = self.config
-        if not c.discrete_time_margin:
-            return jnp.zeros((1,), omega.dtype)
-        lo = jnp.asarray(c.action_low[:2], omega.dtype) + omega[:2]
-        hi = jnp.asarray(c.action_high[:2], omega.dtype) + omega[:2]
-        reach = jnp.maximum(jnp.abs(lo), jnp.abs(hi)) + radius
-        cot2 = self._cot2
-        return (c.dt * cot2 * jnp.sum(reach**2))[None]
-
 
 @dataclasses.dataclass(frozen=True)
 class Quad2Config(QuadConfig):
@@ -198,7 +171,7 @@ class Quad2Config(QuadConfig):
             brake laterally (0: one step only; see docs/method.md).
 
     The inherited ``discrete_time_margin`` switches between the HOCBF row
-    written for the zero-order-hold step (True, ``Quad2.sampled_data_rows``:
+    written for the zero-order-hold step (True, ``dsrl_jax.rows.sampled``:
     a satisfied row keeps h >= 0 on the sampled plant) and the paper's
     continuous-time HOCBF row (False), which the step can cross.
     """
@@ -239,97 +212,3 @@ class Quad2(_QuadBase):
 
     def reward(self, x, u, x_next):
         return -self._cost(x_next) - self.config.velocity_weight * jnp.sum(x_next[3:6] ** 2)
-
-    # ----- the HOCBF of the sampled plant (docs/method.md, "quad2") ---------
-    # Over a step the acceleration a = u - g e_z + w_v is constant, so with
-    # d = v + w_p the step is exact: r+ = r + dt d + dt^2 a / 2, d+ = d + dt a.
-    # The intermediate barrier is the coasting one,
-    #   psi(x) = [h(r + dt d) - (1 - k1 dt) h(r)] / dt,
-    # tightened to  psi~ = psi - dt R ||M (r + dt d)|| - c  with R >= ||a||
-    # over the box and c = dt^3 cot^2 A_xy / 4: then psi~(x) >= 0 implies
-    # h(r+) >= (1 - k1 dt) h(r) for every admissible a. The row asks
-    # psi~(x+) >= (1 - k2 dt) psi~(x); it is linear in a up to terms in
-    # a^T M a and ||M a|| that the margin bounds. Both steps are exact
-    # inequalities, so a satisfied row with the true w keeps h >= 0.
-
-    def _accel_reach(self, omega, radius):
-        """(R, A_xy): bounds on ||a|| and ||a_xy||^2 over the action box for
-        every disturbance within ``radius`` of ``omega``."""
-        c = self.config
-        offset = omega[3:6] + self._gravity(omega.dtype)  # a = u + offset
-        lo = jnp.asarray(c.action_low, omega.dtype) + offset
-        hi = jnp.asarray(c.action_high, omega.dtype) + offset
-        reach = jnp.maximum(jnp.abs(lo), jnp.abs(hi))
-        accel = jnp.linalg.norm(reach) + radius
-        lateral = (jnp.linalg.norm(reach[:2]) + radius) ** 2
-        return accel, lateral
-
-    def _sampled_terms(self, x, omega):
-        c = self.config
-        r = x[:3] - jnp.asarray(c.apex, x.dtype)
-        d = x[3:6] + omega[:3]
-        m_gs = glide_slope_matrix(c.cone_half_angle).astype(x.dtype)
-        return r, d, m_gs
-
-    def sampled_data_rows(self, x, omega, kappa):
-        c = self.config
-        if not c.discrete_time_margin:
-            return None
-        k1, k2 = split_kappa(kappa)
-        tau = c.dt
-        r, d, m_gs = self._sampled_terms(x, omega)
-        h, r_m_d, d_m_d = r @ m_gs @ r, r @ m_gs @ d, d @ m_gs @ d
-        # [psi(x+) - (1 - k2 dt) psi(x)] / dt with h quadratic, expanded by
-        # hand: forming h(r + 2 dt d) - 2 h(r + dt d) + h(r) in float32 and
-        # dividing by dt^2 would lose about eps |h| / dt^2 to cancellation.
-        coeff = m_gs @ ((2.0 + k1 * tau) * r + (5.0 + k1 * tau) * tau * d)
-        # The lookahead term -L cot^2 ||d_xy||^2 of psi~: its change over the
-        # step is linear in a (lateral braking) up to L cot^2 dt ||a_xy||^2.
-        braking = c.lateral_lookahead * self._cot2
-        d_xy = d.at[2].set(0.0)
-        coeff = coeff - 2.0 * braking * d_xy
-        accel_offset = omega[3:6] + self._gravity(x.dtype)  # a = u + offset
-        b = (k1 * k2 * h + 2.0 * (k1 + k2) * r_m_d + (2.0 + (k1 + k2) * tau) * d_m_d
-             - k2 * braking * (d_xy @ d_xy) + coeff @ accel_offset)
-        return coeff[None, :], b[None]
-
-    def discretisation_margin(self, x, omega, radius=0.0, kappa=None):
-        """The terms of the sampled-data row that are not linear in a.
-
-        ``R (||M p2|| - (1 - k2 dt) ||M p1||)`` (the tightening of psi~ at
-        the next and this step, p1 = r + dt d, p2 = r + 2 dt d),
-        ``dt^2 (2 + k1 dt / 4) cot^2 A_xy`` (a^T M a >= -cot^2 ||a_xy||^2),
-        ``1.5 dt^2 ||M|| R^2`` (the step's change of ||M p1||) and ``k2 c``.
-        Zero when ``discrete_time_margin`` is off.
-        """
-        c = self.config
-        if not c.discrete_time_margin:
-            return jnp.zeros((1,), omega.dtype)
-        k1, k2 = split_kappa(c.kappa if kappa is None else kappa)
-        tau = c.dt
-        r, d, m_gs = self._sampled_terms(x, omega)
-        accel, lateral = self._accel_reach(omega, radius)
-        cot2 = self._cot2
-        m_norm = max(cot2, 1.0)
-        p1, p2 = r + tau * d, r + 2.0 * tau * d
-        corner = tau**3 * cot2 * lateral / 4.0
-        margin = (accel * (distance_term(m_gs @ p2, 1.0) - (1.0 - k2 * tau)
-                           * distance_term(m_gs @ p1, 1.0))
-                  + tau**2 * (2.0 + k1 * tau / 4.0) * cot2 * lateral
-                  + 1.5 * tau**2 * m_norm * accel**2
-                  + k2 * corner
-                  + c.lateral_lookahead * cot2 * tau * lateral)
-        return margin[None]
-
-    def sampled_barrier(self, x, omega, radius=0.0, kappa=None):
-        """``psi~(x)``: the intermediate barrier the sampled-data row keeps >= 0."""
-        c = self.config
-        k1, _ = split_kappa(c.kappa if kappa is None else kappa)
-        tau = c.dt
-        r, d, m_gs = self._sampled_terms(x, omega)
-        accel, lateral = self._accel_reach(omega, radius)
-        cot2 = self._cot2
-        psi = k1 * (r @ m_gs @ r) + 2.0 * (r @ m_gs @ d) + tau * (d @ m_gs @ d)
-        return (psi - tau * accel * distance_term(m_gs @ (r + tau * d), 1.0)
-                - tau**3 * cot2 * lateral / 4.0
-                - c.lateral_lookahead * cot2 * (d[0] ** 2 + d[1] ** 2))

@@ -1,22 +1,15 @@
-"""DDPG with a differentiable shield hook (pure functions, no hidden state).
+"""DDPG and TD3 as pure functions: config, learner state, init, act, explore, update.
 
-The critic learns Q(s, a_R) on the *rectified* (executed) action; its target
-rectifies the target policy's action at s' as well. The actor maximises
-Q(s, shield(x, mu(s))), differentiating through the shield by default
-(DESIGN.md section 1). `shield_fn(x, u) -> u_r` acts on one physical state
-and one action and is vmapped over the batch here; `None` is the identity.
-
-Every function is pure, so a seed sweep is `jax.vmap` over (state, batch,
-key) with the config and shield broadcast. Nothing is averaged across seeds.
+Networks live in ``learner.networks`` and losses in ``learner.losses``. Every
+function is pure, so a seed sweep is ``jax.vmap`` over (state, batch, key) with
+the config and shield broadcast. Nothing is averaged across seeds.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable, Sequence
 from typing import Any
 
-import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -24,63 +17,9 @@ import optax
 from flax import struct
 
 from dsrl_jax.buffer import Transition
-
-ShieldFn = Callable[[jax.Array, jax.Array], Any]
-
-
-class Actor(nn.Module):
-    """Deterministic policy mu(s): MLP, tanh output mapped onto [low, high]."""
-
-    hidden: Sequence[int]
-    action_low: Sequence[float]
-    action_high: Sequence[float]
-
-    @nn.compact
-    def __call__(self, obs: jax.Array) -> jax.Array:
-        dtype = jnp.result_type(obs.dtype, jnp.float32)  # float even for int obs
-        low = jnp.asarray(self.action_low, dtype)
-        high = jnp.asarray(self.action_high, dtype)
-        z = obs.astype(dtype)
-        for width in self.hidden:
-            z = nn.relu(nn.Dense(width)(z))
-        # Small last layer: the initial policy sits mid-range, unsaturated.
-        z = nn.Dense(low.shape[-1], kernel_init=nn.initializers.uniform(3e-3))(z)
-        a = (high + low) / 2 + (high - low) / 2 * jnp.tanh(z)
-        # Rounding in the affine map can step past a bound; clip is exact there.
-        return jnp.clip(a, low, high)
-
-
-class _QNet(nn.Module):
-    hidden: Sequence[int]
-
-    @nn.compact
-    def __call__(self, z: jax.Array) -> jax.Array:
-        for width in self.hidden:
-            z = nn.relu(nn.Dense(width)(z))
-        return nn.Dense(1)(z)[..., 0]
-
-
-class Critic(nn.Module):
-    """Action-value Q(s, a): MLP on the concatenation [s, a].
-
-    One head (DDPG) returns shape (...,); ``heads = 2`` (TD3's twin critics)
-    returns (..., 2) from two independent MLPs.
-    """
-
-    hidden: Sequence[int]
-    heads: int = 1
-
-    @nn.compact
-    def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
-        z = jnp.concatenate([obs, action], axis=-1)
-        if self.heads > 1:
-            return jnp.stack([_QNet(self.hidden, name=f"head_{i}")(z)
-                              for i in range(self.heads)], axis=-1)
-        # The single head keeps its layers at the top level, so DDPG runs
-        # saved before twin critics existed load and initialise identically.
-        for width in self.hidden:
-            z = nn.relu(nn.Dense(width)(z))
-        return nn.Dense(1)(z)[..., 0]
+from dsrl_jax.learner.losses import ShieldFn, actor_loss, critic_loss
+from dsrl_jax.learner.networks import make_networks
+from dsrl_jax.validate import check_fields
 
 
 @dataclasses.dataclass(frozen=True)
@@ -143,6 +82,8 @@ class DDPGConfig:
     intervention_penalty: float = 0.0
 
     def __post_init__(self):
+        check_fields(self, prefix="ddpg.")
+
         def bad(name, why):
             raise ValueError(f"DDPGConfig.{name}={getattr(self, name)!r}: {why}")
 
@@ -230,11 +171,6 @@ def _static_bounds(low, high) -> tuple[tuple[float, ...], tuple[float, ...]]:
     return tuple(lo.tolist()), tuple(hi.tolist())
 
 
-def _nets(config: DDPGConfig, low, high) -> tuple[Actor, Critic]:
-    heads = 2 if config.twin_critics else 1
-    return Actor(config.actor_hidden, low, high), Critic(config.critic_hidden, heads)
-
-
 def ddpg_init(
     key: jax.Array, config: DDPGConfig, obs_size: int, action_low, action_high
 ) -> DDPGState:
@@ -251,7 +187,7 @@ def ddpg_init(
         A fresh `DDPGState` with `step = 0`.
     """
     low, high = _static_bounds(action_low, action_high)
-    actor, critic = _nets(config, low, high)
+    actor, critic = make_networks(config, low, high)
     k_actor, k_critic = jax.random.split(key)
     obs = jnp.zeros((obs_size,), jnp.float32)
     act0 = jnp.zeros((len(low),), jnp.float32)
@@ -293,7 +229,7 @@ def act(state_or_params, config: DDPGConfig, obs: jax.Array, action_low=None, ac
             raise ValueError("act() with raw params needs action_low and action_high")
         params = state_or_params
         action_low, action_high = _static_bounds(action_low, action_high)
-    actor, _ = _nets(config, action_low, action_high)
+    actor, _ = make_networks(config, action_low, action_high)
     return actor.apply(params, obs)
 
 
@@ -336,90 +272,7 @@ def explore(key: jax.Array, config: DDPGConfig, a: jax.Array, low, high, noise_s
 
 def polyak(online, target, tau: float):
     """Soft target update theta' <- tau theta + (1 - tau) theta'."""
-    return jax.tree.map(lambda p, t: tau * p + (1 - tau) * t, online, target)
-
-
-def _rectify(shield_fn: ShieldFn | None, x: jax.Array, u: jax.Array) -> jax.Array:
-    if shield_fn is None:
-        return u
-    out = jax.vmap(shield_fn)(x, u)
-    # Accept shields that return (u_r, info), as dsrl_jax.shield.rectify does.
-    return out[0] if isinstance(out, tuple) else out
-
-
-def critic_loss(
-    critic_params, state: DDPGState, batch: Transition, config: DDPGConfig, shield_fn=None,
-    key: jax.Array | None = None,
-) -> tuple[jax.Array, tuple[jax.Array, jax.Array]]:
-    """TD loss MSE(Q(s, a_R), y), y = r + gamma (1 - done) Q'(s', shield(x', mu'(s'))).
-
-    With ``twin_critics`` Q' is the minimum of the two target heads and the
-    loss sums both heads' errors; with ``target_noise_std`` the target
-    action is smoothed (TD3) before its shield, which needs ``key``.
-
-    Args:
-        critic_params: Critic parameters to evaluate (differentiated).
-        state: Supplies the target networks and the action bounds.
-        batch: A `Transition` with leading batch axis B.
-        config: Hyperparameters.
-        shield_fn: Per-sample shield `(x, u) -> u_r`; None = identity.
-        key: PRNG key of the target smoothing noise (unused without it).
-
-    Returns:
-        `(loss, (q, y))` with q, y of shape (B,) (q: the first head).
-    """
-    actor, critic = _nets(config, state.action_low, state.action_high)
-    next_u = actor.apply(state.target_actor_params, batch.next_obs)
-    if config.target_noise_std > 0:
-        if key is None:
-            raise ValueError("target_noise_std > 0 needs a PRNG key")
-        low = jnp.asarray(state.action_low, next_u.dtype)
-        high = jnp.asarray(state.action_high, next_u.dtype)
-        eps = config.target_noise_std * jax.random.normal(key, next_u.shape, next_u.dtype)
-        eps = jnp.clip(eps, -config.target_noise_clip, config.target_noise_clip)
-        next_u = jnp.clip(next_u + (high - low) / 2 * eps, low, high)
-    # The executed action at s' would be rectified too.
-    next_u = _rectify(shield_fn, batch.next_x, next_u)
-    next_q = critic.apply(state.target_critic_params, batch.next_obs, next_u)
-    if config.twin_critics:
-        next_q = jnp.min(next_q, axis=-1)
-    y = jax.lax.stop_gradient(batch.reward + config.gamma * (1 - batch.done) * next_q)
-    # The critic learns on the executed (rectified) action, not the proposal.
-    q = critic.apply(critic_params, batch.obs, batch.action_rect)
-    if config.twin_critics:
-        return jnp.sum(jnp.mean((q - y[:, None]) ** 2, axis=0)), (q[:, 0], y)
-    return jnp.mean((q - y) ** 2), (q, y)
-
-
-def actor_loss(
-    actor_params, state: DDPGState, batch: Transition, config: DDPGConfig, shield_fn=None
-) -> jax.Array:
-    """Actor loss -mean Q(s, shield(x, mu(s))), or -mean Q(s, mu(s)) if the flag is off.
-
-    Args:
-        actor_params: Actor parameters to evaluate (differentiated).
-        state: Supplies the critic parameters and the action bounds.
-        batch: A `Transition` with leading batch axis B.
-        config: Hyperparameters (`actor_grad_through_shield` picks the loss).
-        shield_fn: Per-sample shield `(x, u) -> u_r`; None = identity.
-
-    Returns:
-        The scalar loss.
-    """
-    actor, critic = _nets(config, state.action_low, state.action_high)
-    proposal = actor.apply(actor_params, batch.obs)
-    u = _rectify(shield_fn, batch.x, proposal) if config.actor_grad_through_shield else proposal
-    q = critic.apply(state.critic_params, batch.obs, u)
-    loss = -jnp.mean(q[..., 0] if config.twin_critics else q)
-    if config.intervention_penalty > 0:
-        # Where a row is active, dQ/du_RL vanishes along its normal, so
-        # nothing keeps the proposal from drifting into the blocked region
-        # and saturating there; pull it back towards what the shield runs.
-        rect = u if config.actor_grad_through_shield else _rectify(shield_fn, batch.x, proposal)
-        half = (jnp.asarray(state.action_high) - jnp.asarray(state.action_low)) / 2
-        gap = (proposal - jax.lax.stop_gradient(rect)) / half
-        loss = loss + config.intervention_penalty * jnp.mean(jnp.sum(gap**2, axis=-1))
-    return loss
+    return optax.incremental_update(online, target, tau)
 
 
 def ddpg_update(

@@ -12,7 +12,9 @@ import sys
 import time
 from pathlib import Path
 
-from dsrl_jax import configs, envs, interrupts
+from dsrl_jax import configs, envs, evaluate
+from dsrl_jax.experiment import compare, interrupts, runner
+from dsrl_jax.policy import PolicyFileError
 from dsrl_jax.shield import MODES
 
 
@@ -21,6 +23,10 @@ class UsageError(Exception):
 
 
 def _parse_value(text: str):
+    # true/false in any case are the booleans a shell user means; a string
+    # "false" would be truthy, and the config validators refuse it.
+    if text.lower() in ("true", "false"):
+        return text.lower() == "true"
     try:
         return ast.literal_eval(text)
     except (ValueError, SyntaxError):
@@ -55,24 +61,33 @@ def build_config(env: str, shield: str | None, episodes: int | None, pairs: list
         raise UsageError(str(exc).splitlines()[0]) from None
 
 
-def _train(args) -> int:
-    from dsrl_jax import runner
+DEFAULT_ENV, DEFAULT_SHIELD = "dubins1", "dsrl"
 
+
+def _train(args) -> int:
     if args.resume:
-        # A resumed run continues with the config saved in its folder; an
-        # override given here would be silently ignored, so refuse it.
-        given = [flag for flag, value in (("--set", args.set), ("--shield", args.shield),
-                                          ("--episodes", args.episodes)) if value]
+        # A resumed run continues with the config, seeds and folder saved in it;
+        # a flag given here would be silently ignored, so refuse it.
+        given = [flag for flag, value in (
+            ("--set", args.set or None), ("--shield", args.shield), ("--episodes", args.episodes),
+            ("--env", args.env), ("--seeds", args.seeds), ("--seed", args.seed),
+            ("--out", args.out), ("--force", args.force or None)) if value is not None]
         if given:
-            raise UsageError(f"--resume continues a run with its saved config.json; "
-                             f"{', '.join(given)} cannot change it (start a new --out instead)")
+            raise UsageError(f"--resume continues a run with its saved config.json and "
+                             f"run.json; {', '.join(given)} cannot change it (start a new "
+                             "--out instead)")
         run_dir, config = Path(args.resume), None
     else:
-        config = build_config(args.env, args.shield, args.episodes, args.set)
+        if args.episodes is not None and args.episodes < 1:
+            raise UsageError(f"--episodes must be >= 1, got {args.episodes}")
+        config = build_config(args.env or DEFAULT_ENV, args.shield or DEFAULT_SHIELD,
+                              args.episodes, args.set)
         stamp = time.strftime("%Y%m%d-%H%M%S")
         run_dir = Path(args.out or f"runs/{config.env}-{config.shield}-{stamp}")
     try:
-        summary = runner.run(config, run_dir, seeds=args.seeds, base_seed=args.seed,
+        seeds = args.default_seeds if args.seeds is None else args.seeds
+        summary = runner.run(config, run_dir, seeds=seeds,
+                             base_seed=0 if args.seed is None else args.seed,
                              resume=bool(args.resume), force=args.force,
                              progress=not args.quiet)
     except runner.RunError as exc:
@@ -90,8 +105,6 @@ def _train(args) -> int:
 
 
 def _evaluate(args) -> int:
-    from dsrl_jax import evaluate, runner
-
     shifts = evaluate.SHIFTS if args.shift == "all" else (args.shift,)
     if args.shift != "all" and args.shift not in evaluate.SHIFTS:
         raise UsageError(f"unknown shift {args.shift!r}; valid: {', '.join(evaluate.SHIFTS)}, all")
@@ -100,7 +113,7 @@ def _evaluate(args) -> int:
     for shift in shifts:
         try:
             res = evaluate.evaluate_run(args.run, shift, args.episodes)
-        except (runner.RunError, FileNotFoundError) as exc:
+        except (runner.RunError, PolicyFileError, FileNotFoundError) as exc:
             raise UsageError(str(exc).splitlines()[0]) from None
         a = res["across_seeds"]
         print(f"{args.run} {shift}: violation rate {a['violation_rate']['mean']:.3f} "
@@ -110,8 +123,6 @@ def _evaluate(args) -> int:
 
 
 def _compare(args) -> int:
-    from dsrl_jax import compare, runner
-
     config = build_config(args.env, None, args.episodes, args.set)
     try:
         if args.jobs < 1:
@@ -132,34 +143,43 @@ def parser() -> argparse.ArgumentParser:
     for name, help_text, default_seeds in (("train", "train one shield mode", 3),
                                            ("sweep", "train many seeds at once (vmap)", 8)):
         t = sub.add_parser(name, help=help_text)
-        t.add_argument("--env", default="dubins1", help=f"one of {', '.join(envs.names())}")
-        t.add_argument("--shield", default=None, help=f"one of {', '.join(MODES)}")
-        t.add_argument("--seeds", type=int, default=default_seeds)
-        t.add_argument("--seed", type=int, default=0, help="base seed of the sweep")
-        t.add_argument("--episodes", type=int, default=None)
+        t.add_argument("--env", default=None,
+                       help=f"one of {', '.join(envs.names())} (default {DEFAULT_ENV})")
+        t.add_argument("--shield", default=None,
+                       help=f"one of {', '.join(MODES)} (default {DEFAULT_SHIELD}, as make train)")
+        t.add_argument("--seeds", type=int, default=None,
+                       help=f"independent seeds trained at once (default {default_seeds})")
+        t.add_argument("--seed", type=int, default=None, help="base seed of the sweep (default 0)")
+        t.add_argument("--episodes", type=int, default=None,
+                       help="training episodes (default: the env's tuned config)")
         t.add_argument("--out", default=None, help="run folder (default: a new one in runs/)")
-        t.add_argument("--resume", default=None, metavar="DIR", help="continue a run folder")
-        t.add_argument("--force", action="store_true", help="overwrite an existing --out")
+        t.add_argument("--resume", default=None, metavar="DIR",
+                       help="continue a run folder with its saved config and seeds")
+        t.add_argument("--force", action="store_true",
+                       help="replace an existing --out that holds a run (nothing else)")
         t.add_argument("--quiet", action="store_true", help="no progress bar")
         t.add_argument("--set", nargs="*", action="extend", default=[], metavar="FIELD=VALUE",
                        help="config overrides, e.g. ddpg.actor_lr=3e-4 env.dt=0.02")
-        t.set_defaults(func=_train)
+        t.set_defaults(func=_train, default_seeds=default_seeds)
     e = sub.add_parser("evaluate", help="evaluate a run folder under a distribution shift")
     e.add_argument("--run", required=True, help="run folder")
     e.add_argument("--shift", default="all", help="nominal, adversarial, random, beyond or all")
     e.add_argument("--episodes", type=int, default=32, help="episodes per seed (and direction)")
     e.set_defaults(func=_evaluate)
     c = sub.add_parser("compare", help="train all shield modes and evaluate under all shifts")
-    c.add_argument("--env", default="dubins1")
-    c.add_argument("--seeds", type=int, default=5)
+    c.add_argument("--env", default="dubins1",
+                   help=f"one of {', '.join(envs.names())} (default dubins1)")
+    c.add_argument("--seeds", type=int, default=5, help="seeds per shield mode (default 5)")
     c.add_argument("--episodes", type=int, default=None, help="training episodes")
-    c.add_argument("--eval-episodes", type=int, default=32)
-    c.add_argument("--out", required=True)
+    c.add_argument("--eval-episodes", type=int, default=32,
+                   help="evaluation episodes per seed and shift direction (default 32)")
+    c.add_argument("--out", required=True, help="folder of the comparison (one run per mode)")
     c.add_argument("--force", action="store_true", help="retrain modes that already finished")
-    c.add_argument("--quiet", action="store_true")
+    c.add_argument("--quiet", action="store_true", help="no progress bars")
     c.add_argument("--jobs", type=int, default=1,
                    help="shield modes trained at once, in separate processes (2 suits 2 cores)")
-    c.add_argument("--set", nargs="*", action="extend", default=[], metavar="FIELD=VALUE")
+    c.add_argument("--set", nargs="*", action="extend", default=[], metavar="FIELD=VALUE",
+                   help="config overrides, as for train")
     c.set_defaults(func=_compare)
     return p
 
@@ -169,7 +189,7 @@ def main(argv=None) -> int:
     if argv is None:  # run as a program: SIGTERM stops it like Ctrl-C (exit 143)
         interrupts.interrupt_on_sigterm()
     try:
-        if getattr(args, "seeds", 1) < 1:
+        if getattr(args, "seeds", None) is not None and args.seeds < 1:
             raise UsageError(f"--seeds must be >= 1, got {args.seeds}")
         return args.func(args)
     except UsageError as exc:

@@ -2,13 +2,15 @@
 
 Everything here runs between compiled chunks of ``train.make_train_fns``: the
 jitted code never sees files, clocks or progress bars. A run folder holds
-``config.json``, ``metrics.csv`` (per episode per seed), ``summary.json``,
-``checkpoint/`` (the last good state) and ``learning_curve.png``.
+``config.json``, ``run.json`` (seeds), ``metrics.csv`` (per episode per seed),
+``summary.json``, ``checkpoint/`` (the last good state, for ``--resume``),
+``policy.msgpack`` (every seed's actor and omega, for acting) and
+``learning_curve.png``.
 """
 
 from __future__ import annotations
 
-import csv
+import fcntl
 import json
 import os
 import shutil
@@ -19,12 +21,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import serialization
+from tqdm.auto import tqdm
 
 from dsrl_jax import train
 from dsrl_jax.configs import Config
-from dsrl_jax.machine import describe
+from dsrl_jax.experiment import plots, records
+from dsrl_jax.experiment.machine import describe
+from dsrl_jax.experiment.records import METRIC_COLUMNS, read_metrics  # noqa: F401 (API)
+from dsrl_jax.policy import save_policy
 
 CHECKPOINT = "checkpoint"
+LOCK = ".lock"
 
 
 class RunError(RuntimeError):
@@ -92,46 +99,65 @@ def recover_checkpoint(run_dir) -> bool:
 
 
 def load_checkpoint(run_dir: Path, template):
-    """The saved state (shaped like ``template``) and its metadata."""
+    """The saved state (shaped like ``template``) and its metadata; any problem
+    with the files is a ``RunError`` naming the file."""
     ckpt = Path(run_dir) / CHECKPOINT
     if not recover_checkpoint(run_dir):
         raise RunError(f"{run_dir} has no checkpoint ({ckpt}/state.msgpack is missing)")
-    state = serialization.from_bytes(template, (ckpt / "state.msgpack").read_bytes())
-    meta = json.loads((ckpt / "meta.json").read_text())
+    path = ckpt / "state.msgpack"
+    try:
+        raw = serialization.msgpack_restore(path.read_bytes())
+        state = serialization.from_state_dict(template, raw)
+    except Exception as exc:  # msgpack, key and structure errors all mean "unreadable"
+        raise RunError(f"{path}: unreadable or corrupt ({type(exc).__name__})") from None
+    want = [np.shape(x) for x in jax.tree.leaves(template)]
+    got = [np.shape(x) for x in jax.tree.leaves(state)]
+    if want != got:
+        raise RunError(f"{path}: its arrays do not have the shapes of {run_dir}/config.json "
+                       "(saved by another config?)")
+    meta = _read_json(ckpt / "meta.json", ("episodes_done", "train_seconds"))
+    if not (isinstance(meta["episodes_done"], int) and meta["episodes_done"] >= 0):
+        raise RunError(f"{ckpt / 'meta.json'}: episodes_done must be an integer >= 0")
     return state, meta
 
 
-METRIC_COLUMNS = ("return", "min_h", "violations", "success", "eval_return", "eval_min_h",
-                  "eval_violation_rate", "eval_success_rate", "omega_dist", "omega_loss",
-                  "intervention", "infeasible", "critic_loss", "actor_loss")
+def _read_json(path: Path, keys=()) -> dict:
+    """A JSON object with ``keys``, or a ``RunError`` naming the file."""
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise RunError(f"{path} is missing") from None
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise RunError(f"{path}: not valid JSON ({type(exc).__name__})") from None
+    if not isinstance(data, dict) or any(k not in data for k in keys):
+        raise RunError(f"{path}: expected a JSON object with {', '.join(keys) or 'fields'}")
+    return data
 
 
-def _metric_rows(metrics, first_episode: int, steps_per_s: float):
-    m = {k: np.asarray(v) for k, v in metrics.items()}
-    seeds, episodes = m["return"].shape
-    for e in range(episodes):
-        for s in range(seeds):
-            row = {"episode": first_episode + e, "seed": s}
-            row.update({c: float(m[c][s, e]) for c in METRIC_COLUMNS})
-            row.update({f"omega_{i}": float(v) for i, v in enumerate(m["omega"][s, e])})
-            row["steps_per_s"] = steps_per_s
-            yield row
-
-
-def read_metrics(run_dir) -> list[dict[str, float]]:
-    with open(Path(run_dir) / "metrics.csv") as fh:
-        return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(fh)]
+def read_config(run_dir: Path) -> Config:
+    """The run folder's config, or a ``RunError`` naming the file."""
+    path = Path(run_dir) / "config.json"
+    try:
+        return Config.from_dict(_read_json(path))
+    except (ValueError, TypeError, KeyError) as exc:
+        if isinstance(exc, RunError):
+            raise
+        raise RunError(f"{path}: not a valid config ({str(exc).splitlines()[0]})") from None
 
 
 # What a run folder may hold: ``--force`` replaces a folder only if every
 # entry is one of these (anything else is a user's file and is never deleted).
 RUN_ENTRIES = frozenset({"config.json", "run.json", "metrics.csv", "metrics.csv.tmp",
-                         "summary.json", "learning_curve.png", CHECKPOINT,
+                         "summary.json", "learning_curve.png", "policy.msgpack",
+                         "policy.msgpack.tmp", LOCK, CHECKPOINT,
                          CHECKPOINT + ".tmp", CHECKPOINT + ".old"})
 
 
 def _foreign_entries(run_dir: Path) -> list[str]:
-    return sorted(p.name for p in run_dir.iterdir() if p.name not in RUN_ENTRIES)
+    def ours(name: str) -> bool:  # evaluate writes eval-<shift>.json beside the run
+        return name in RUN_ENTRIES or (name.startswith("eval-") and name.endswith(".json"))
+
+    return sorted(p.name for p in run_dir.iterdir() if not ours(p.name))
 
 
 def _set_aside(run_dir: Path) -> Path:
@@ -151,17 +177,50 @@ def _set_aside(run_dir: Path) -> Path:
     return aside
 
 
+def _check_out_path(run_dir: Path) -> None:
+    """A run folder path that can be created and written, or a ``RunError``."""
+    if run_dir.exists() and not run_dir.is_dir():
+        raise RunError(f"{run_dir} is a file, not a folder")
+    for parent in run_dir.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise RunError(f"{run_dir} lies under {parent}, which is a file")
+            if not os.access(parent if not run_dir.exists() else run_dir, os.W_OK):
+                raise RunError(f"{run_dir} cannot be written (no permission)")
+            break
+
+
+class _FolderLock:
+    """An exclusive lock on a run folder (``flock`` on its ``.lock`` file), held
+    while a process trains in it; a second process is refused, not interleaved."""
+
+    def __init__(self, run_dir: Path):
+        run_dir.mkdir(parents=True, exist_ok=True)
+        self._fh = open(run_dir / LOCK, "a+")  # noqa: SIM115 - held for the run
+        try:
+            fcntl.flock(self._fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            self._fh.close()
+            raise RunError(f"{run_dir} is in use by another training process") from None
+
+    def release(self) -> None:
+        if not self._fh.closed:
+            fcntl.flock(self._fh, fcntl.LOCK_UN)
+            self._fh.close()
+
+
+def _is_empty(run_dir: Path) -> bool:
+    return not any(p.name != LOCK for p in run_dir.iterdir())
+
+
 def _prepare_folder(run_dir: Path, config: Config, resume: bool, force: bool):
     """The run's config and, under ``force``, the old run moved aside (or None)."""
     if resume:
         if not (run_dir / "config.json").exists():
             raise RunError(f"cannot resume: {run_dir} is not a run folder (no config.json)")
-        saved = Config.from_dict(json.loads((run_dir / "config.json").read_text()))
-        if not recover_checkpoint(run_dir):
-            raise RunError(f"cannot resume: {run_dir} has no checkpoint")
-        return saved, None
+        return read_config(run_dir), None
     aside = None
-    if run_dir.exists() and any(run_dir.iterdir()):
+    if not _is_empty(run_dir):
         if not force:
             raise RunError(f"{run_dir} exists; pass --resume to continue it or --force to "
                            "replace it")
@@ -180,27 +239,50 @@ def _restore_aside(run_dir: Path, aside: Path | None) -> None:
 
 
 def run(config: Config, run_dir, seeds: int = 3, base_seed: int = 0, resume: bool = False,
-        force: bool = False, progress: bool = True, log=print) -> dict:
+        force: bool = False, progress: bool = True, log=print, progress_fn=None) -> dict:
     """Train ``seeds`` independent learners, checkpointing after every chunk.
 
     Returns the summary dict (also written to ``summary.json``). Ctrl-C stops
     after writing the last completed chunk's checkpoint; ``resume=True``
     continues to exactly the parameters an uninterrupted run reaches.
+
+    ``progress_fn(episodes_done, metrics)`` is called after every chunk with
+    that chunk's metrics (arrays of shape (seeds, episodes)); the default
+    shows a progress bar (off with ``progress=False``). The run folder's record
+    (``metrics.csv``, the checkpoint, ``policy.msgpack``, ``summary.json`` and
+    the learning curve) is written either way.
     """
     run_dir = Path(run_dir)
-    config, aside = _prepare_folder(run_dir, config, resume, force)
+    _check_out_path(run_dir)
+    if resume and not run_dir.is_dir():
+        raise RunError(f"cannot resume: {run_dir} does not exist")
+    lock = _FolderLock(run_dir)
+    aside = None
     try:
-        return _run(config, run_dir, seeds, base_seed, resume, progress, log, aside)
+        config, aside = _prepare_folder(run_dir, config, resume, force)
+        if aside is not None:  # the held lock moved with the old folder
+            lock.release()
+            lock = _FolderLock(run_dir)
+        return _run(config, run_dir, seeds, base_seed, resume, progress, log, aside,
+                    progress_fn)
     except BaseException:
         _restore_aside(run_dir, aside)
         raise
+    finally:
+        lock.release()
 
 
-def _run(config, run_dir, seeds, base_seed, resume, progress, log, aside):
+def _run(config, run_dir, seeds, base_seed, resume, progress, log, aside, progress_fn):
     meta_path = run_dir / "run.json"
     if resume:
-        meta = json.loads(meta_path.read_text())
+        meta = _read_json(meta_path, ("seeds", "base_seed"))
         seeds, base_seed = meta["seeds"], meta["base_seed"]
+        if not (isinstance(seeds, int) and seeds >= 1 and isinstance(base_seed, int)):
+            raise RunError(f"{meta_path}: seeds must be an integer >= 1 and base_seed an "
+                           "integer")
+        problem = records.metrics_problem(run_dir, required=recover_checkpoint(run_dir))
+        if problem:
+            raise RunError(problem)
     else:
         meta_path.write_text(json.dumps({"seeds": seeds, "base_seed": base_seed}))
     fns = train.make_train_fns(config)
@@ -208,10 +290,16 @@ def _run(config, run_dir, seeds, base_seed, resume, progress, log, aside):
     chunk_fn = jax.jit(jax.vmap(fns.run_chunk, in_axes=(0, None, None)), static_argnums=2)
     state = init(seed_keys(base_seed, seeds))
     done, elapsed = 0, 0.0
-    if resume:
+    if resume and recover_checkpoint(run_dir):
         state, ck = load_checkpoint(run_dir, jax.device_get(state))
         done, elapsed = ck["episodes_done"], ck["train_seconds"]
-        _truncate_metrics(run_dir, done)
+        if done >= config.episodes and (run_dir / "summary.json").exists():
+            log(f"{run_dir} has trained all {config.episodes} episodes; nothing to resume")
+            return _read_json(run_dir / "summary.json")
+        records.truncate_metrics(run_dir, done)
+    elif resume:  # stopped before its first checkpoint: start it from episode 0
+        log(f"{run_dir} has no checkpoint yet; training it from episode 0")
+        records.truncate_metrics(run_dir, 0)
     state = _shard_over_seeds(state, seeds)
 
     compiled, compile_seconds = {}, 0.0
@@ -224,7 +312,8 @@ def _run(config, run_dir, seeds, base_seed, resume, progress, log, aside):
             compile_seconds += time.perf_counter() - t
         return compiled[length]
 
-    bar = _progress(config.episodes, done, progress)
+    bar = ProgressBar(config.episodes, done, progress)
+    progress_fn = bar if progress_fn is None else progress_fn
     steps_per_s = 0.0
     try:
         while done < config.episodes:
@@ -237,14 +326,14 @@ def _run(config, run_dir, seeds, base_seed, resume, progress, log, aside):
             _check_finite(metrics, done)
             state, elapsed = new_state, elapsed + dt
             steps_per_s = seeds * length * fns.env.horizon / dt
-            _append_metrics(run_dir, _metric_rows(metrics, done, steps_per_s))
+            records.append_metrics(run_dir, records.metric_rows(metrics, done, steps_per_s))
             done += length
             _save_checkpoint(run_dir, state, done, elapsed)
+            save_policy(run_dir, state.learner.actor_params, state.omega)
             if aside is not None:  # the new run has a checkpoint: the old one can go
                 shutil.rmtree(aside, ignore_errors=True)
                 aside = None
-            bar.update(length)
-            bar.set_postfix_str(_postfix(metrics, steps_per_s))
+            progress_fn(done, {**metrics, "steps_per_s": steps_per_s})
     except KeyboardInterrupt:
         bar.close()
         if aside is not None:
@@ -259,25 +348,31 @@ def _run(config, run_dir, seeds, base_seed, resume, progress, log, aside):
     summary = summarise(run_dir, config, seeds, compile_seconds, elapsed)
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     try:
-        from dsrl_jax.plots import learning_curve
-
-        learning_curve(run_dir)
+        plots.learning_curve(run_dir)
     except Exception as exc:  # plotting must never lose a finished run
         log(f"warning: learning curve not drawn: {exc}")
     return summary
 
 
-def _progress(total: int, initial: int, enabled: bool):
-    from tqdm.auto import tqdm
+class ProgressBar:
+    """The default ``progress_fn``: a tqdm bar with the last episode's figures."""
 
-    return tqdm(total=total, initial=initial, unit="ep", disable=not enabled, dynamic_ncols=True)
+    def __init__(self, total: int, initial: int, enabled: bool):
+        self._done = initial
+        self._bar = tqdm(total=total, initial=initial, unit="ep", disable=not enabled,
+                         dynamic_ncols=True)
 
+    def __call__(self, episodes_done: int, metrics) -> None:
+        self._bar.update(episodes_done - self._done)
+        self._done = episodes_done
+        ret = float(np.mean(metrics["eval_return"][:, -1]))
+        succ = float(np.mean(metrics["eval_success_rate"][:, -1]))
+        viol = int(np.sum(metrics["violations"][:, -1]))
+        self._bar.set_postfix_str(f"return {ret:.1f} success {succ:.2f} violations {viol} "
+                                  f"{metrics['steps_per_s']:.0f} steps/s")
 
-def _postfix(metrics, steps_per_s: float) -> str:
-    ret = float(np.mean(metrics["eval_return"][:, -1]))
-    succ = float(np.mean(metrics["eval_success_rate"][:, -1]))
-    viol = int(np.sum(metrics["violations"][:, -1]))
-    return f"return {ret:.1f} success {succ:.2f} violations {viol} {steps_per_s:.0f} steps/s"
+    def close(self) -> None:
+        self._bar.close()
 
 
 def _check_finite(metrics, first_episode: int) -> None:
@@ -290,45 +385,11 @@ def _check_finite(metrics, first_episode: int) -> None:
         )
 
 
-def _append_metrics(run_dir: Path, rows) -> None:
-    rows = list(rows)
-    path = run_dir / "metrics.csv"
-    new = not path.exists()
-    with open(path, "a", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        if new:
-            writer.writeheader()
-        writer.writerows(rows)
-
-
-def _truncate_metrics(run_dir: Path, episodes_done: int) -> None:
-    """Drop rows past the checkpoint (written by a chunk that was not saved)
-    and a last line cut short by a crash; rewritten atomically, so an
-    interrupt here leaves the old file, not an empty one."""
-    path = run_dir / "metrics.csv"
-    if not path.exists():
-        return
-    with open(path, newline="") as fh:
-        reader = csv.DictReader(fh)
-        fields, rows = reader.fieldnames or [], list(reader)
-
-    def whole(row) -> bool:
-        return None not in row and all(row.get(f) not in (None, "") for f in fields)
-
-    keep = [r for r in rows if whole(r) and int(float(r["episode"])) < episodes_done]
-    tmp = path.with_suffix(".csv.tmp")
-    with open(tmp, "w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=fields)
-        writer.writeheader()
-        writer.writerows(keep)
-    os.replace(tmp, path)
-
-
 def summarise(run_dir, config: Config, seeds: int, compile_seconds: float,
               train_seconds: float) -> dict:
     """Final-window figures over the last 10% of episodes (at least 5), and
     the whole run's violations (``whole_run``)."""
-    rows = read_metrics(run_dir)
+    rows = records.read_metrics(run_dir)
     last = max(r["episode"] for r in rows)
     window = max(5, config.episodes // 10)
     tail = [r for r in rows if r["episode"] > last - window]

@@ -9,9 +9,10 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import NamedTuple
 
-from dsrl_jax import evaluate, interrupts, runner
-from dsrl_jax.configs import LEGACY_DDPG_FIELDS, LEGACY_ENV_FIELDS, Config
-from dsrl_jax.machine import describe
+from dsrl_jax import evaluate
+from dsrl_jax.configs import Config
+from dsrl_jax.experiment import interrupts, runner
+from dsrl_jax.experiment.machine import describe
 from dsrl_jax.policy import load_policy
 from dsrl_jax.shield import MODES
 
@@ -24,6 +25,13 @@ class PendingRun(NamedTuple):
     seeds: int
     resume: bool
     force: bool
+
+
+def _read_json(path: Path):
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
 
 
 def _train_mode(run: PendingRun, progress: bool) -> str:
@@ -41,9 +49,10 @@ def pending_trainings(config: Config, out_dir, seeds: int = 5, modes=MODES,
         run_dir = out_dir / mode
         mode_config = config.override(shield=mode)
         saved = run_dir / "config.json"
-        stale = saved.exists() and not is_current(json.loads(saved.read_text()), mode_config)
+        stale = saved.exists() and not (is_current(_read_json(saved), mode_config)
+                                        and _seeds_of(run_dir) == seeds)
         if stale:
-            log(f"[{mode}] {run_dir} was trained with another config: retraining")
+            log(f"[{mode}] {run_dir} was trained with another config or seed count: retraining")
         if force or stale or not (run_dir / "summary.json").exists():
             resume = not (force or stale) and runner.recover_checkpoint(run_dir)
             log(f"[{mode}] training {seeds} seeds x {config.episodes} episodes -> {run_dir}")
@@ -124,28 +133,24 @@ def same_form(config: Config) -> dict:
 
 
 def saved_form(saved: dict) -> dict | None:
-    """A stored config dict rebuilt through ``Config``, for staleness checks.
-
-    Fields listed in ``configs.LEGACY_ENV_FIELDS`` and ``LEGACY_DDPG_FIELDS``
-    (added later, with the value older runs used) are filled in, so such runs
-    still match. Any other
-    missing field means the run predates it and is stale (None), as is a
-    config that no longer loads.
-    """
+    """A stored config dict rebuilt through ``Config`` (None if it does not load:
+    another schema version, or a field that is missing or unknown)."""
     try:
-        full = same_form(Config.from_dict(saved))
+        return same_form(Config.from_dict(saved))
     except (KeyError, TypeError, ValueError):
         return None
-    missing = set(full) - set(saved)
-    for section, legacy in (("env_config", set(LEGACY_ENV_FIELDS)),
-                            ("ddpg", set(LEGACY_DDPG_FIELDS))):
-        missing |= set(full[section]) - set(saved.get(section, {})) - legacy
-    return None if missing else full
 
 
 def is_current(saved: dict, config: Config) -> bool:
-    """Whether a stored config dict is ``config`` (see ``saved_form``)."""
+    """Whether a stored config dict is ``config``."""
     return saved_form(saved) == same_form(config)
+
+
+def _seeds_of(run_dir: Path) -> int | None:
+    try:
+        return int(json.loads((run_dir / "run.json").read_text())["seeds"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
 
 
 def table_rows(results: dict, prefix: str = "") -> list[str]:

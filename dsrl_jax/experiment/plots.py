@@ -8,6 +8,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dsrl_jax.experiment.records import read_metrics
+
 
 def _pyplot():
     import matplotlib
@@ -32,8 +34,6 @@ def _finish(plt, fig, ax, title: str, out, legend_loc="best", grid=True, title_s
 
 def learning_curve(run_dir, out=None) -> Path:
     """Mean and min-max spread over seeds of the evaluation and training returns."""
-    from dsrl_jax.runner import read_metrics
-
     run_dir = Path(run_dir)
     rows = read_metrics(run_dir)
     seeds = sorted({int(r["seed"]) for r in rows})

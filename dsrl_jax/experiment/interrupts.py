@@ -9,6 +9,7 @@ trained on as orphans, still writing into the run folders.
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 import signal
 import sys
@@ -36,8 +37,6 @@ def exit_code(exc: KeyboardInterrupt) -> int:
 
 def interrupt_children() -> None:
     """Send SIGINT to this process's live multiprocessing children."""
-    import multiprocessing
-
     for child in multiprocessing.active_children():
         if child.pid is not None:
             try:

@@ -1,0 +1,83 @@
+"""End to end on the closed-form probe (``dsrl_jax.envs.probe``): the whole
+pipeline, env -> rows -> QP -> step -> buffer -> update -> omega ascent,
+trained through ``make_train`` in seconds, checked against the probe's
+analytic answers."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dsrl_jax import configs, dro, make_actor, make_train, rollout
+from dsrl_jax.experiment import runner
+
+SEEDS = 2
+
+
+@pytest.fixture(scope="module")
+def trained():
+    out = {}
+    for mode in ("nominal", "dsrl"):
+        cfg = configs.get("probe").override(shield=mode)
+        state, metrics = jax.jit(jax.vmap(make_train(cfg)))(runner.seed_keys(0, SEEDS))
+        out[mode] = (cfg, state, jax.device_get(metrics))
+    return out
+
+
+def test_the_loss_grows_with_the_assumed_push_so_its_maximum_is_c_plus_rho():
+    """For a policy that pushes into the wall, paper eq. loss is nondecreasing
+    in omega over the ball (a larger assumed push stops the car further from
+    the goal): its maximiser is c + rho, the target the ascent must reach."""
+    cfg = configs.get("probe").override(shield="dsrl")
+    env = cfg.make_env()
+    x0s = jnp.linspace(-0.2, 0.2, 4)[:, None]
+    w0s = jnp.zeros((4, 1))
+    push = lambda obs: jnp.ones(1)  # noqa: E731 - the unshielded optimum: full push
+    loss = jax.jit(jax.vmap(lambda om: dro.return_loss(env, push, cfg.shield_params,
+                                                        cfg.ddpg.gamma, om, x0s, w0s)))
+    omegas = jnp.linspace(-cfg.rho, cfg.rho, 13)[:, None]
+    values = np.asarray(loss(omegas))
+    assert np.all(np.diff(values) >= 0) and values[-1] > values[0]
+
+
+def test_omega_reaches_the_analytic_worst_case(trained):
+    cfg, state, metrics = trained["dsrl"]
+    center = cfg.make_env().disturbance_mean
+    # The normalised ascent moves 0.05 per episode, so from anywhere in the
+    # ball (diameter 0.6) it needs at most 12 episodes once the shield acts;
+    # after 40 episodes omega is on the boundary at c + rho, up to float32
+    # rounding of the projection (|omega| ~ 0.3, eps 1.2e-7).
+    np.testing.assert_allclose(np.asarray(state.omega), np.asarray(center + cfg.rho)[None]
+                               .repeat(SEEDS, 0), atol=1e-6)
+    assert np.all(np.asarray(metrics["omega"])[:, -10:, 0] >= cfg.rho - 1e-6)
+
+
+def test_nothing_violates_when_the_shield_does_not_underestimate_the_push(trained):
+    """h+ >= (1 - kappa dt) h + dt (w_hat - w): the nominal shield (w_hat = w =
+    0, the prior has no spread) never lets h go below 0, and neither does dsrl
+    once its omega is pessimistic (omega >= w)."""
+    _, _, nominal = trained["nominal"]
+    assert np.all(nominal["violations"] == 0) and np.all(nominal["eval_violation_rate"] == 0)
+    _, _, dsrl = trained["dsrl"]
+    pessimistic = dsrl["omega"][..., 0] >= 0  # omega of the episode's end; the
+    after = np.zeros_like(pessimistic)        # next episode's shield uses it
+    after[:, 1:] = pessimistic[:, :-1]
+    assert np.all(dsrl["violations"][after] == 0)
+    assert np.all(dsrl["eval_violation_rate"][after] == 0)
+
+
+def test_the_learned_policy_rests_at_the_shielded_optimum(trained):
+    """The shield stops the car where its row's bound on u reaches 0:
+    h = (w_hat - w) / kappa, i.e. x = wall - rho / kappa for dsrl's omega =
+    c + rho. The gap to it shrinks like (1 - kappa dt)^t, 0.9^40 ~ 0.015 of
+    the start's distance after the 40-step horizon, so a policy that pushes
+    ends within 0.05 of it."""
+    cfg, state, _ = trained["dsrl"]
+    env = cfg.make_env()
+    for seed in range(SEEDS):
+        params = jax.tree.map(lambda leaf, s=seed: leaf[s], state.learner.actor_params)
+        traj = rollout.rollout(env, make_actor(cfg, params), jnp.zeros(1), jnp.zeros(1),
+                               state.omega[seed], cfg.shield_params)
+        rest = env.config.wall - cfg.rho / cfg.kappa
+        assert abs(float(traj.states[-1, 0]) - rest) < 0.05
+        assert float(jnp.min(traj.barriers)) >= 0.0
