@@ -77,8 +77,8 @@ def test_different_keys_give_different_weights():
     critic_init = jax.jit(critic.init)
     chex.assert_trees_all_equal(STATE.critic_params, critic_init(k_critic, obs, u))
     assert not np.allclose(
-        STATE.critic_params["params"]["Dense_0"]["kernel"],
-        critic_init(k_actor, obs, u)["params"]["Dense_0"]["kernel"],
+        STATE.critic_params[0]["params"]["Dense_0"]["kernel"],
+        critic_init(k_actor, obs, u)[0]["params"]["Dense_0"]["kernel"],
     )
     chex.assert_trees_all_equal(STATE.target_actor_params, STATE.actor_params)
     chex.assert_trees_all_equal(STATE.target_critic_params, STATE.critic_params)
@@ -231,9 +231,9 @@ def test_critic_target_uses_rectified_next_action():
     actor = Actor(CFG.actor_hidden, LOW, HIGH)
     critic = Critic(CFG.critic_hidden)
     u_next = jnp.clip(actor.apply(STATE.target_actor_params, BATCH.next_obs), -0.1, 0.1)
-    q_next = critic.apply(STATE.target_critic_params, BATCH.next_obs, u_next)
+    q_next = critic.apply(STATE.target_critic_params, BATCH.next_obs, u_next)[:, 0]
     y = BATCH.reward + CFG.gamma * (1 - BATCH.done) * q_next
-    q = critic.apply(STATE.critic_params, BATCH.obs, BATCH.action_rect)
+    q = critic.apply(STATE.critic_params, BATCH.obs, BATCH.action_rect)[:, 0]
     loss, (q_out, y_out) = critic_loss(STATE.critic_params, STATE, BATCH, CFG, clip_shield)
     np.testing.assert_allclose(y_out, y, rtol=1e-6)
     np.testing.assert_allclose(q_out, q, rtol=1e-6)
@@ -262,7 +262,7 @@ def test_clip_shield_gradient_is_the_chain_rule():
     critic = Critic(CFG.critic_hidden)
     mu, vjp_actor = jax.vjp(lambda p: actor.apply(p, BATCH.obs), STATE.actor_params)
     u_r = jnp.clip(mu, -0.1, 0.1)
-    dq_du = jax.vmap(jax.grad(lambda s, u: critic.apply(STATE.critic_params, s, u), 1))(
+    dq_du = jax.vmap(jax.grad(lambda s, u: critic.apply(STATE.critic_params, s, u)[0], 1))(
         BATCH.obs, u_r
     )
     inside = (jnp.abs(mu) < 0.1).astype(mu.dtype)  # d clip / d u
@@ -396,7 +396,8 @@ def test_nan_reward_sets_finite_false():
     ],
 )
 def test_config_validation(field, value):
-    with pytest.raises(ValueError, match=f"DDPGConfig.{field}"):
+    """Every bad value is refused with a message that names its field."""
+    with pytest.raises(ValueError, match=rf"\b{field}\b"):
         DDPGConfig(**{field: value})
 
 
@@ -439,11 +440,13 @@ TD3 = dataclasses.replace(CFG, twin_critics=True, target_noise_std=0.2, target_n
                           policy_delay=2)
 
 
-def test_single_critic_parameters_unchanged_by_the_twin_option():
-    """Default DDPG keeps its parameter tree, so saved runs load and match."""
-    assert set(STATE.critic_params["params"]) == {"Dense_0", "Dense_1", "Dense_2"}
+def test_the_critic_is_an_ensemble_of_one_or_two_independent_heads():
+    """One parameter tree per head: DDPG has one, TD3 two that start apart."""
+    assert len(STATE.critic_params) == 1
+    assert set(STATE.critic_params[0]["params"]) == {"Dense_0", "Dense_1", "Dense_2"}
     twin = _init_jit(KEY, TD3, O, LOW, HIGH)
-    assert set(twin.critic_params["params"]) == {"head_0", "head_1"}
+    assert len(twin.critic_params) == 2
+    assert set(twin.critic_params[1]["params"]) == {"Dense_0", "Dense_1", "Dense_2"}
     q = Critic(TD3.critic_hidden, 2).apply(twin.critic_params, BATCH.obs, BATCH.action_rect)
     assert q.shape == (B, 2) and not np.allclose(q[:, 0], q[:, 1])
 

@@ -16,8 +16,8 @@ from dsrl_jax.envs.dubins import rotation
 NAMES = ("dubins1", "dubins2", "quad", "quad2")
 
 
-def test_names_are_the_four_envs():
-    assert envs.names() == NAMES
+def test_names_are_the_four_systems_and_the_probe():
+    assert envs.names() == (*NAMES, "probe")
 
 
 # ---------------------------------------------------------------- the equations

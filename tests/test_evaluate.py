@@ -106,7 +106,7 @@ def test_evaluate_bad_input(trained_run, tmp_path, capsys):
     (empty / "config.json").write_text((trained_run / "config.json").read_text())
     (empty / "run.json").write_text((trained_run / "run.json").read_text())
     assert cli.main(["evaluate", "--run", str(empty), "--shift", "nominal"]) == 2
-    assert "no checkpoint" in capsys.readouterr().err
+    assert "no saved policy" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("override, match", [("env.rho=-1", "rho"),
@@ -136,7 +136,7 @@ def test_compare_in_two_processes_gives_the_numbers_of_one(tiny, tmp_path):
     logs.clear()
     compare.compare(cfg.override(episodes=4), tmp_path / "one", log=logs.append,
                     **{**kw, "modes": ("none",)})
-    assert sum("another config: retraining" in line for line in logs) == 1
+    assert sum("retraining" in line for line in logs) == 1
     with pytest.raises(ValueError, match="jobs"):
         compare.compare(cfg, tmp_path / "three", jobs=0, **kw)
 

@@ -16,7 +16,7 @@ import pytest
 
 from dsrl_jax import configs, train
 from dsrl_jax import shield as shield_lib
-from dsrl_jax.experiment import cli, runner
+from dsrl_jax.experiment import cli, records, runner
 
 
 def test_learned_omega_stays_in_the_ambiguity_dims(tiny):
@@ -199,7 +199,7 @@ def test_truncated_metrics_drop_a_line_cut_short_and_the_unsaved_chunk(tmp_path)
     lines = [header, "0,0,-1.5,10.0", "0,1,-2.5,10.0", "1,0,-1.0,10.0", "1,1,-2.0,10.0",
              "2,0,-0.5,10.0", "1"]  # episode 2 was not checkpointed; "1" is a cut line
     (tmp_path / "metrics.csv").write_text("\n".join(lines))
-    runner._truncate_metrics(tmp_path, episodes_done=2)
+    records.truncate_metrics(tmp_path, episodes_done=2)
     rows = runner.read_metrics(tmp_path)
     assert [(r["episode"], r["seed"]) for r in rows] == [(0, 0), (0, 1), (1, 0), (1, 1)]
     assert not (tmp_path / "metrics.csv.tmp").exists()

@@ -338,7 +338,7 @@ def _run(config, run_dir, seeds, base_seed, resume, progress, log, aside, progre
         bar.close()
         if aside is not None:
             log(f"interrupted before the first checkpoint; the replaced run is back in {run_dir}")
-        elif recover_checkpoint(run_dir):
+        elif any(_complete(run_dir / (CHECKPOINT + x)) for x in ("", ".tmp", ".old")):
             log(f"interrupted: checkpoint after episode {done} kept in {run_dir}; continue with "
                 f"--resume {run_dir}")
         else:
