@@ -6,8 +6,8 @@ dubins2's and quad2's sampled-data rows and quad's margin make a satisfied row
 imply ``h(x+) >= (1 - k1 dt) h(x)`` on the sampled plant whenever the rows'
 disturbance is the true one. With the prior's spread set to 0 (the episode
 disturbance is the rows' one), a barrier can therefore be crossed only in a
-step whose QP was infeasible: every episode with a violating step must have an
-infeasible step. Whether a default *learns* (success, return) varies with the
+step whose QP was infeasible: every episode that crosses h = 0 by more than
+float32 rounding must have an infeasible step. Whether a default *learns* (success, return) varies with the
 machine's float rounding; it is reported in each run's ``summary.json`` and
 measured by the comparisons (``make reproduce``, docs/results.md), not asserted.
 Run with ``pytest -m slow``; CI runs them.
@@ -26,8 +26,11 @@ def check_rows_hold(name, tmp_path):
     assert config.shield == "nominal"
     runner.run(config, tmp_path / name, seeds=3, progress=False)
     rows = runner.read_metrics(tmp_path / name)
-    violating = [r for r in rows if r["violations"] > 0]
-    unexplained = [r for r in violating if r["infeasible"] == 0]
+    # A step that keeps the row keeps h(x+) >= (1 - k1 dt) h(x) up to float32
+    # rounding of h itself: |h| stays below ~100 on these tasks (|r| < 10 m),
+    # and 100 * 64 eps(float32) ~ 8e-4, so a crossing deeper than 1e-3 in an
+    # episode whose every QP was feasible breaks the rows' guarantee.
+    unexplained = [r for r in rows if r["infeasible"] == 0 and r["min_h"] < -1e-3]
     assert not unexplained, (f"{name}: {len(unexplained)} episodes crossed h = 0 with every "
                              f"QP feasible, e.g. {unexplained[0]}")
 
