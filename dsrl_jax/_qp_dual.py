@@ -47,7 +47,7 @@ def goldfarb_idnani(x0: jax.Array, C: jax.Array, d: jax.Array, run: jax.Array, m
     Args:
         x0: (n,) point to project.
         C, d: (nc, n) and (nc,) constraints, well scaled (|x0|, |d| ~ 1).
-        run: () bool; False returns immediately (used to skip under vmap).
+        run: () bool; False returns immediately (so a vmapped call can skip the work).
         max_steps: static cap on add/drop steps.
 
     Returns:
