@@ -11,9 +11,9 @@ seed's final policy, on 32 fixed initial states and prior draws, and reports
   between the two;
 - what the loss's rollouts do with each (final goal distance, crossings);
 - the adversarial evaluation (docs/method.md, "Evaluation under distribution
-  shift"; its 32 episodes, the worst of 16 directions) with the shield's omega set to the learned one and to the
-  best candidate: what the method would give if the ascent found the global
-  maximiser.
+  shift"; its 32 episodes, the worst of 16 directions) with the shield's omega
+  set to the learned one and to the best candidate: what the method would give
+  if the ascent found the global maximiser.
 
 A best candidate far from the learned omega that violates where the learned
 one does not means the method's safety rests on the ascent stopping at a
