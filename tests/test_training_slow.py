@@ -8,8 +8,9 @@ disturbance is the true one. With the prior's spread set to 0 (the episode
 disturbance is the rows' one), a barrier can therefore be crossed only in a
 step whose QP was infeasible: every episode that crosses h = 0 by more than
 float32 rounding must have an infeasible step. Whether a default *learns*
-(success, return) varies with the machine's float rounding; it is reported in each run's ``summary.json`` and
-measured by the comparisons (``make reproduce``, docs/results.md), not asserted.
+(success, return) varies with the machine's float rounding; it is reported in
+each run's ``summary.json`` and measured by the comparisons (``make
+reproduce``, docs/results.md), not asserted.
 Run with ``pytest -m slow``; CI runs them.
 """
 
