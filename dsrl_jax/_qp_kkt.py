@@ -13,6 +13,42 @@ import jax
 import jax.numpy as jnp
 
 
+def binade(x: jax.Array) -> jax.Array:
+    """Integer e with x * 2^-e in [1/2, 1) for normal x >= 0.
+
+    Read off the exponent bits, so no rounding is involved. Zero and subnormal
+    x give the smallest e (x * 2^-e is then a normal number or 0), infinite
+    and NaN x the largest; e is clamped so that 2^e and 2^-e are both normal.
+    """
+    fi = jnp.finfo(x.dtype)
+    bias = fi.maxexp - 1
+    bits = jax.lax.bitcast_convert_type(x, jnp.dtype(f"int{fi.bits}"))
+    field = jax.lax.shift_right_logical(bits, jnp.asarray(fi.nmant, bits.dtype)) & (2 * bias + 1)
+    return jnp.clip(field - (bias - 1), 1 - bias, bias - 1)
+
+
+def pow2(e: jax.Array, dt) -> jax.Array:
+    """2^e exactly, for integers e with 2^e normal (as `binade` returns)."""
+    fi = jnp.finfo(dt)
+    ity = jnp.dtype(f"int{fi.bits}")
+    field = (e + (fi.maxexp - 1)).astype(ity)
+    return jax.lax.bitcast_convert_type(field << jnp.asarray(fi.nmant, ity), dt)
+
+
+def row_scale(A: jax.Array) -> jax.Array:
+    """2^-e_j per row of A (k, m), e_j the binade of max_i |A_ji|.
+
+    Multiplying a row by it is exact and brings its largest entry to
+    [1/2, 1), so the row's squares neither overflow nor underflow. The max
+    is unrolled over the (static, <= 8) columns: elementwise ops fuse into
+    their consumers, where a reduce is a kernel of its own.
+    """
+    mx = jnp.abs(A[:, 0])
+    for i in range(1, A.shape[1]):
+        mx = jnp.maximum(mx, jnp.abs(A[:, i]))
+    return pow2(-binade(mx), A.dtype)
+
+
 def box_pattern(w: jax.Array, lo: jax.Array, hi: jax.Array) -> tuple[jax.Array, ...]:
     """Classifies coordinates of w = u_ref + A^T lam against the box.
 
@@ -94,19 +130,31 @@ def polish(u_ref, A, b, lo, hi, rows, free, clo):
 def pattern_jvp(primals, tangents):
     """Tangents (du, dlam) of the projection on its active pattern.
 
+    primals = (u_ref, A, b, lo, hi, u, lam, c), c (k,) the rows' powers of
+    two (`row_scale`); tangents = (du_ref, dA, db, dlo, dhi).
+
     Differentiates u_F = u_ref_F + A_RF^T lam_R, u_C = bound_C and
     A_R u + b_R = 0 (rows R: lam > 0; box pattern from u_ref + A^T lam).
     Linear in the tangents, so reverse mode follows by transposition.
     """
-    u_ref, A, b, lo, hi, u, lam = primals
+    u_ref, A, b, lo, hi, u, lam, c = primals
     du_ref, dA, db, dlo, dhi = tangents
     rows = lam > 0
     free, clo, _ = box_pattern(u_ref + A.T @ lam, lo, hi)
     dbound = jnp.where(clo, dlo, dhi)
     v = du_ref + dA.T @ lam
-    M = jnp.where(rows[:, None] & free[None, :], A, 0.0)
-    Ac = jnp.where(rows[:, None] & ~free[None, :], A, 0.0)
-    rhs = dA @ u + Ac @ dbound + db
-    dlam = -psd_solve(M @ M.T, M @ jnp.where(free, v, 0.0) + rhs, rows)
-    du = jnp.where(free, v + A.T @ dlam, dbound)
-    return du, dlam
+    # The system is solved for the rows times c, powers of two (exact), so
+    # that M M^T does not overflow or underflow for rows far from unit scale;
+    # the multiplier tangent of a row scaled by c is dlam / c. Non-finite
+    # entries of A (ill-posed data, whose derivative need only be finite)
+    # enter as 0; u_ref, lo and hi only choose the pattern, and u and lam
+    # are finite, so no tangent meets a non-finite number.
+    A = jnp.where(jnp.isfinite(A), A, 0.0)
+    M = jnp.where(rows[:, None] & free[None, :], A, 0.0) * c[:, None]
+    Ac = jnp.where(rows[:, None] & ~free[None, :], A, 0.0) * c[:, None]
+    rhs = (dA @ u) * c + Ac @ dbound + db * c
+    dlam_c = -psd_solve(M @ M.T, M @ jnp.where(free, v, 0.0) + rhs, rows)
+    # M^T (not A^T): the same sum on the free coordinates (dlam is 0 off the
+    # active rows), and rows with non-finite entries never enter it.
+    du = jnp.where(free, v + M.T @ dlam_c, dbound)
+    return du, dlam_c * c

@@ -16,11 +16,13 @@ import jax
 import jax.numpy as jnp
 
 
-def solve_one(u_ref: jax.Array, a: jax.Array, b: jax.Array, lo: jax.Array, hi: jax.Array):
+def solve_one(u_ref: jax.Array, a: jax.Array, b: jax.Array, lo: jax.Array, hi: jax.Array,
+              c: jax.Array):
     """Projects u_ref onto {lo <= u <= hi, a·u + b >= 0}.
 
     Args:
         u_ref, a, lo, hi: (m,) arrays; b: () scalar.
+        c: () power of two with max|c a| in [1/2, 1) (`_qp_kkt.row_scale`).
 
     Returns:
         (u, lam, feasible): the projection (or the least-violation point when
@@ -48,9 +50,14 @@ def solve_one(u_ref: jax.Array, a: jax.Array, b: jax.Array, lo: jax.Array, hi: j
     w = u_ref + t_mid * a
     free = (w > lo) & (w < hi)
     bound = jnp.clip(w, lo, hi)
-    slope = jnp.sum(jnp.where(free, a * a, 0.0))
-    num = jnp.sum(jnp.where(free, a * u_ref, a * bound)) + b
-    lam = jnp.where(slope > 0, -num / jnp.where(slope > 0, slope, 1.0), t_next)
+    # The slope squares the row: it is formed from c a (exact, max|c a| in
+    # [1/2, 1)), so that rows near the ends of the exponent range neither
+    # overflow nor underflow; -num / slope is then -(c num) / (c^2 slope) * c,
+    # the same number.
+    ac = a * c
+    slope = jnp.sum(jnp.where(free, ac * ac, 0.0))
+    num = (jnp.sum(jnp.where(free, a * u_ref, a * bound)) + b) * c
+    lam = jnp.where(slope > 0, -num / jnp.where(slope > 0, slope, 1.0) * c, t_next)
     lam = jnp.clip(lam, t_prev, t_next)
     # Least violation: every coordinate with a_i != 0 goes to the bound that
     # maximises a·u; the others stay at clip(u_ref) (closest such point).

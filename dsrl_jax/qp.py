@@ -27,6 +27,19 @@ the box face maximising a·u, for k >= 2 s* comes from Wolfe's finite
 nearest-point method and u from a second projection onto
 box ∩ {A u + b + s* >= 0}. `info.feasible` is then False.
 
+Failing closed (docs/qp.md): `info.feasible` is True only for well-posed
+data (every entry finite, lo <= hi), a feasible method result, and a check
+of every row at the returned u (`CERT_EPS`). For ill-posed data
+`info.violation` is +inf and the action comes from the fallback data: a row
+with a non-finite entry is dropped, a coordinate with lo_i > hi_i is fixed at
+the midpoint, one with a non-finite bound at the other bound (or 0), and a
+non-finite u_ref_i is moved to the middle of its interval. k = 0 clips, k = 1
+takes the box point that maximises the finite row's margin, k >= 2 projects;
+u is finite and inside every finite, non-empty [lo_i, hi_i]. Rows are scaled
+by powers of two from their largest entry before anything squares them,
+which is exact, so rows of any finite scale are solved alike; multipliers,
+slack and violation are reported for the rows as given.
+
 Derivatives (forward and reverse, every argument) come from a `custom_jvp`
 on the KKT system of the active pattern: rows with λ_j > 0 and coordinates
 whose u_ref + A^T λ lies on or beyond a bound. Inactive and weakly active rows
@@ -47,6 +60,12 @@ __all__ = ["QPInfo", "solve"]
 
 MAX_ROWS = 8
 MAX_DIM = 8
+# A satisfied row farther than FAR max|u_ref, lo, hi| from the origin is
+# dropped before the k >= 2 data scale is taken (see `_solve_rows`).
+FAR = 1024
+# The feasibility certificate: feasible requires a_j u + b_j >= -CERT_EPS eps
+# (|a_j|_1 sigma + |b_j|) for every row (see `solve`).
+CERT_EPS = 2048
 
 
 class QPInfo(NamedTuple):
@@ -54,8 +73,10 @@ class QPInfo(NamedTuple):
 
     Attributes:
         active: (k,) bool, row j has a positive multiplier at the solution.
-        feasible: () bool, the box meets all rows.
-        violation: () total squared row violation at u (0 when feasible).
+        feasible: () bool, the data is well posed, the box meets all rows and
+            every row holds at u (module docstring).
+        violation: () total squared row violation at u (0 when feasible,
+            +inf when the data is ill posed).
         multipliers: (k,) row multipliers λ >= 0 (u = clip(u_ref + A^T λ)).
         slack: (k,) least-squares slack s* added to b (0 when feasible).
     """
@@ -84,23 +105,86 @@ def _check(u_ref, A, b, lo, hi):
     return k, m
 
 
-def _solve_rows(u_ref, A, b, lo, hi):
-    """k >= 2 forward pass: (u, lam, feasible, slack) in original units."""
+def _fold(op, x: jax.Array, init) -> jax.Array:
+    """op-reduction of x's last (static, <= 8) axis, unrolled from `init`.
+
+    Elementwise ops fuse into the kernel that consumes them, where a reduce
+    is a kernel of its own: on the k = 1 hot path (a couple of dozen tiny
+    kernels per call) each one costs several percent.
+    """
+    out = jnp.full(x.shape[:-1], init, x.dtype)
+    for i in range(x.shape[-1]):
+        out = op(out, x[..., i])
+    return out
+
+
+def _all_last(x: jax.Array) -> jax.Array:
+    return _fold(jnp.logical_and, x, True)
+
+
+def _solve_rows(u_ref, A, b, lo, hi, e_row):
+    """k >= 2 forward pass on rows scaled by powers of two.
+
+    A, b are the raw rows times 2^-e_row (max-abs in [1/2, 1) per row, zero
+    rows zero). Multiplying a row by a power of two changes no rounding, so
+    every quantity below equals the one computed from the raw rows, only
+    without their overflow and underflow.
+
+    Returns:
+        (u, lam, feasible, slack, sigma): lam and slack in the scaled rows'
+        units, sigma the data scale the tolerances are relative to.
+    """
     k, m = A.shape
     dt = u_ref.dtype
-    norms = jnp.linalg.norm(A, axis=1)
-    nz = norms > 0
-    inv_n = jnp.where(nz, 1.0 / jnp.where(nz, norms, 1.0), 1.0)
+    # The norms come from each a_j scaled once more to max-abs ~1, so that
+    # their squares stay normal even where a_j is small next to b_j.
+    e_a = _qp_kkt.binade(jnp.max(jnp.abs(A), axis=1))
+    A_hat = A * _qp_kkt.pow2(-e_a, dt)[:, None]
+    n_hat = jnp.linalg.norm(A_hat, axis=1)
+    nz = n_hat > 0
+    inv_hat = jnp.where(nz, 1.0 / jnp.where(nz, n_hat, 1.0), 1.0)
+    # inv_n normalises a row to unit length; a zero row keeps its raw b
+    # (2^e_row b) as its scale, which is what the raw rows give.
+    inv_n = jnp.where(nz, inv_hat * _qp_kkt.pow2(-e_a, dt), _qp_kkt.pow2(e_row, dt))
+    b_dist = jnp.where(nz, (b * _qp_kkt.pow2(-e_a, dt)) * inv_hat, b * inv_n)
+    # A row farther than FAR max|u_ref, lo, hi| from the origin (|b_j|/|a_j|)
+    # with b_j > 0 holds on the ball of radius 3 sqrt(m) max|u_ref, lo, hi|,
+    # which holds the box and every Goldfarb-Idnani iterate of a feasible
+    # problem: it constrains nothing, and is dropped so that its distance
+    # does not enter sigma. (In sigma the 32 eps tolerances would be
+    # absolute in its units: a satisfied row at distance 1e7 made float32
+    # accept any violation of the others.) Nearer rows stay in sigma, as
+    # they always have, so the tolerances are at most FAR times looser.
+    base = jnp.max(jnp.abs(jnp.concatenate([u_ref, lo, hi])))
+    keep = ~((jnp.abs(b_dist) > FAR * base) & (b > 0))
+    A, b = jnp.where(keep[:, None], A, 0.0), jnp.where(keep, b, 0.0)
+    b_dist = jnp.where(keep, b_dist, 0.0)
     # The data's scale includes each row's distance from the origin, |b_j|/|a_j|:
     # with u_ref = lo = hi = 0 alone it fell to `tiny` and b / sigma overflowed.
-    sigma = jnp.maximum(jnp.max(jnp.abs(jnp.concatenate([u_ref, lo, hi, b * inv_n]))),
-                        jnp.finfo(dt).tiny)
+    sigma = jnp.maximum(jnp.maximum(base, jnp.max(jnp.abs(b_dist))), jnp.finfo(dt).tiny)
     # Unit rows and unit-size data make the method's tolerances meaningful.
-    An, bn = A * inv_n[:, None], b * inv_n / sigma
+    An, bn = jnp.where(keep[:, None], A_hat * inv_hat[:, None], 0.0), b_dist / sigma
     x0, lon, hin = u_ref / sigma, lo / sigma, hi / sigma
     eye = jnp.eye(m, dtype=dt)
     C = jnp.concatenate([An, eye, -eye])
     steps = 4 * (k + 2 * m) + 8
+    # The least-squares slack weighs the rows in their raw units, so it gets
+    # the raw rows times one common power of two 2^-E: E = 0 while the largest
+    # row's binade lies within 1/3 of the exponent range (then these are the
+    # raw rows), else E brings it to that edge, where the squares of Wolfe's
+    # method cannot overflow. Rows more than that range below the largest
+    # weigh ~0 in the least squares either way.
+    lim = (jnp.finfo(dt).maxexp - 1) // 3
+    e_max = jnp.max(jnp.where(jnp.any(A != 0, axis=1) | (b != 0), e_row, -lim))
+    e_common = e_max - jnp.clip(e_max, -lim, lim)
+    e_w = jnp.clip(e_row - e_common, 2 - jnp.finfo(dt).maxexp, jnp.finfo(dt).maxexp - 2)
+    w, inv_w = _qp_kkt.pow2(e_w, dt), _qp_kkt.pow2(-e_w, dt)
+    A_w, b_w = A * w[:, None], b * w
+    # XLA fuses elementwise producers into a small dot and then reduces it in
+    # another order; the barrier keeps the kernels below fed by materialised
+    # arrays, as the raw rows were, so that they round as they did.
+    A, b, An, bn, inv_n, sigma, A_w, b_w = jax.lax.optimization_barrier(
+        (A, b, An, bn, inv_n, sigma, A_w, b_w))
 
     tol = 64 * jnp.finfo(dt).eps
     # The tie-break set box ∩ {A u + b + s* >= 0} is a thin face. It is not
@@ -115,10 +199,10 @@ def _solve_rows(u_ref, A, b, lo, hi):
         # of length 2 traces each kernel once.
         W_prev, x_prev, lam_prev, infeas, s = carry
         run2 = second & infeas
-        # Least squares of the raw rows (not the unit ones): s is in units of
-        # sigma and rescaled per row for the unit-row projection below.
-        s = jnp.where(run2, _qp_dual.min_norm_slack(A, b / sigma, lon, hin, run2,
-                                                    8 * (k + m) + 16), s)
+        # Least squares of the common-scaled rows (not the unit ones): s is in
+        # units of sigma and rescaled per row for the unit-row projection.
+        s_w = _qp_dual.min_norm_slack(A_w, b_w / sigma, lon, hin, run2, 8 * (k + m) + 16)
+        s = jnp.where(run2, s_w * inv_w, s)
         s_rel = jnp.where(run2, s * inv_n, 0.0)
         d = jnp.concatenate([bn + s_rel, d_box])
         x, W, lam_all, bad = _qp_dual.goldfarb_idnani(x0, C, d, ~second | infeas, steps)
@@ -157,19 +241,22 @@ def _solve_rows(u_ref, A, b, lo, hi):
     use_gi = use_gi & jnp.all(jnp.isfinite(u_gi)) & jnp.all(jnp.isfinite(lam_gi))
     u = jnp.where(use_gi, u_gi, u)
     lam = jnp.where(use_gi, lam_gi, lam)
-    return u, lam, feasible, slack
+    return u, lam, feasible, slack, sigma
 
 
 @jax.custom_jvp
-def _attach(u_ref, A, b, lo, hi, u, lam):
-    """Identity on (u, lam); its JVP is the active-pattern KKT derivative."""
+def _attach(u_ref, A, b, lo, hi, u, lam, c):
+    """Identity on (u, lam); its JVP is the active-pattern KKT derivative.
+
+    c (k,) are the rows' powers of two (`_qp_kkt.row_scale`), held fixed.
+    """
     return u, lam
 
 
 @_attach.defjvp
 def _attach_jvp(primals, tangents):
     du, dlam = _qp_kkt.pattern_jvp(primals, tangents[:5])
-    return primals[5:], (du, dlam)
+    return primals[5:7], (du, dlam)
 
 
 def solve(u_ref: jax.Array, A: jax.Array, b: jax.Array, lo: jax.Array,
@@ -180,11 +267,15 @@ def solve(u_ref: jax.Array, A: jax.Array, b: jax.Array, lo: jax.Array,
         u_ref: (m,) reference action.
         A: (k, m) row normals, k static in 0..8.
         b: (k,) offsets.
-        lo, hi: (m,) finite bounds with lo <= hi.
+        lo, hi: (m,) bounds; finite with lo <= hi for a well-posed problem.
 
     Returns:
         (u, info): the projection (or least-violation action) and `QPInfo`.
-        The dtype follows the inputs (float32 or float64).
+        The dtype follows the inputs (float32 or float64). Ill-posed data
+        (a non-finite entry, some lo_i > hi_i) gives info.feasible = False,
+        info.violation = +inf and the fallback action of the module
+        docstring: always finite, inside [lo, hi] where that is finite and
+        non-empty.
 
     Raises:
         ValueError: at trace time, when shapes do not fit together.
@@ -195,19 +286,101 @@ def solve(u_ref: jax.Array, A: jax.Array, b: jax.Array, lo: jax.Array,
     u_ref, A, b, lo, hi = (jnp.asarray(x, dt) for x in (u_ref, A, b, lo, hi))
     k, _ = _check(u_ref, A, b, lo, hi)
     sg = jax.lax.stop_gradient
-    p = [sg(x) for x in (u_ref, A, b, lo, hi)]
-    if k == 0:
-        u0, lam0 = jnp.clip(p[0], p[3], p[4]), jnp.zeros((0,), dt)
-        feasible, slack = jnp.ones((), bool), jnp.zeros((0,), dt)
-    elif k == 1:
-        u0, l0, feasible = _qp_one.solve_one(p[0], p[1][0], p[2][0], p[3], p[4])
-        lam0 = l0[None]
-        slack = jnp.where(feasible, 0.0, jnp.maximum(0.0, -(p[1] @ u0 + p[2])))
+    fin = jnp.isfinite
+    coord_ok = fin(lo) & fin(hi) & (lo <= hi)
+    row_ok = _all_last(fin(A)) & fin(b)
+    well_posed = _all_last(coord_ok & fin(u_ref)) & _all_last(row_ok)
+    # The fallback problem: ill-posed parts replaced by finite values (and
+    # well-posed data returned by the `where`s unchanged, bit for bit).
+    point = jnp.where(fin(lo) & fin(hi), 0.5 * lo + 0.5 * hi,
+                      jnp.where(fin(lo), lo, jnp.where(fin(hi), hi, 0.0)))
+    lo_c, hi_c = jnp.where(coord_ok, lo, point), jnp.where(coord_ok, hi, point)
+    u_c = jnp.where(fin(u_ref), u_ref, 0.5 * lo_c + 0.5 * hi_c)
+    A_c, b_c = jnp.where(row_ok[:, None], A, 0.0), jnp.where(row_ok, b, 0.0)
+    scale = _fold(jnp.maximum, jnp.maximum(jnp.abs(u_c), jnp.maximum(jnp.abs(lo_c), jnp.abs(hi_c))),
+                  0.0)
+    if k <= 1:
+        # k = 0, 1 (the hot path) run on the data as given, and where it is
+        # ill posed their answer is replaced by the fallback action: no
+        # per-entry select enters the closed form's loops (each costs a
+        # kernel or a repeat for every one of its 2m breakpoints). The closed
+        # form scales its one row itself.
+        p = [sg(x) for x in (u_ref, A, b, lo, hi)]
+        if k == 0:
+            u0, lam0 = jnp.clip(p[0], p[3], p[4]), jnp.zeros((0,), dt)
+            feasible = jnp.ones((), bool)
+            u_fb = jnp.clip(u_c, lo_c, hi_c)
+            c_row = jnp.ones((0,), dt)
+        else:
+            c_row = _qp_kkt.row_scale(p[1])
+            u0, l0, feasible = _qp_one.solve_one(p[0], p[1][0], p[2][0], p[3], p[4], c_row[0])
+            lam0 = l0[None]
+            # The k = 1 fallback action: the point of the fallback box that
+            # maximises the row's margin a.u + b (its least-violation action,
+            # nearest clip(u_ref) among those), or clip(u_ref) if the row is
+            # not finite -- the safest action the finite data allows.
+            a_c = A_c[0]
+            u_fb = jnp.where(a_c > 0, hi_c, jnp.where(a_c < 0, lo_c,
+                                                      jnp.clip(u_c, lo_c, hi_c)))
+        rows_p = p[1:3]
     else:
-        u0, lam0, feasible, slack = _solve_rows(*p)
-    u, lam = _attach(u_ref, A, b, lo, hi, u0, lam0)
-    viol = jnp.sum(jnp.square(jnp.maximum(0.0, -(p[1] @ u0 + p[2]))))
-    info = QPInfo(active=lam0 > 0, feasible=feasible,
-                  violation=jnp.where(feasible, jnp.zeros((), dt), viol),
+        # Each row is solved as 2^-e_j (a_j, b_j), max-abs in [1/2, 1): a
+        # power of two changes no rounding, so well-scaled rows give the raw
+        # rows' answer bit for bit, and rows near the ends of the exponent
+        # range neither overflow nor underflow when squared. The fallback
+        # problem is solved like any other.
+        e_row = _qp_kkt.binade(sg(jnp.max(jnp.abs(jnp.concatenate([A_c, b_c[:, None]], axis=1)),
+                                          axis=1)))
+        to_raw, inv_c = _qp_kkt.pow2(-e_row, dt), _qp_kkt.pow2(e_row, dt)
+        A_s, b_s = A_c * to_raw[:, None], b_c * to_raw
+        # Materialised (see `_solve_rows`): the kernels then round as on raw rows.
+        p = list(jax.lax.optimization_barrier(tuple(sg(x) for x in (u_c, A_s, b_s, lo_c, hi_c))))
+        u0, lam0, feasible, slack_s, scale = _solve_rows(*p, e_row)
+        rows_p = p[1:3]
+    # Fail closed: a claim of feasibility must survive a check of every row
+    # at the returned u. The check's CERT_EPS eps (|a_j|_1 sigma + |b_j|) is
+    # above what the methods accept -- k = 1 is exact to (m + 1) eps of that
+    # quantity; k >= 2 accepts 32 eps sigma |a_j| at the active-set iterate,
+    # then clips it (adding up to sqrt(m) times that) and keeps the polish
+    # within 4x + 64 eps sigma of it, below 1100 eps sigma |a_j|_1 for
+    # m <= 8 -- plus the rounding of the check itself, (m + 1) eps of the
+    # same quantity. sigma is max|u_ref, lo, hi| for k = 1 and
+    # `_solve_rows`' data scale for k >= 2; the check runs on the rows the
+    # method solved (raw for k = 1, scaled for k >= 2). Non-finite entries of
+    # the result (no path is known to give one from finite data; this is the
+    # last guard) are replaced by those of clip(u_ref), multipliers by 0,
+    # before the derivative rule sees them.
+    r_s = rows_p[0] @ u0 + rows_p[1]
+    u_ok, lam_ok = fin(u0), fin(lam0)
+    finite = _all_last(u_ok) & _all_last(lam_ok)
+    tau = CERT_EPS * jnp.finfo(dt).eps * (_fold(jnp.add, jnp.abs(rows_p[0]), 0.0) * scale
+                                          + jnp.abs(rows_p[1]))
+    ok = well_posed & finite
+    feasible = feasible & _all_last(r_s >= -tau) & ok
+    box_c = jnp.clip(u_c, lo_c, hi_c)
+    lam0 = jnp.where(lam_ok, lam0, 0.0)
+    if k >= 2:
+        u0, lam0 = jnp.where(u_ok, u0, box_c), lam0 * to_raw
+        u, lam = _attach(u_c, A_c, b_c, lo_c, hi_c, u0, lam0, sg(to_raw))
+    else:
+        # The derivative rule runs on the data as given (no select in its
+        # loops either); it meets no non-finite number (`_qp_kkt.pattern_jvp`),
+        # and the fallback's derivative is 0.
+        u, lam = _attach(u_ref, A, b, lo, hi, jnp.where(u_ok, u0, 0.0), lam0, sg(c_row))
+        u = jnp.where(well_posed, jnp.where(u_ok, u, box_c), sg(u_fb))
+        lam = jnp.where(well_posed, lam, 0.0)
+    # Row quantities in the raw rows' units; they overflow to inf beyond the
+    # range whose squares are finite (rows of ~1e19 and more in float32).
+    r = r_s if k <= 1 else r_s * inv_c
+    if k == 1:
+        slack = jnp.where(feasible | ~ok, 0.0, jnp.maximum(0.0, -r))
+    elif k >= 2:
+        slack = jnp.where(finite, slack_s * inv_c, 0.0)
+    else:
+        slack = jnp.zeros((0,), dt)
+    viol = jnp.sum(jnp.square(jnp.maximum(0.0, -r)))
+    info = QPInfo(active=lam > 0, feasible=feasible,
+                  violation=jnp.where(feasible, jnp.zeros((), dt),
+                                      jnp.where(ok, viol, jnp.inf)),
                   multipliers=lam, slack=slack)
     return u, info

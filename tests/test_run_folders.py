@@ -55,6 +55,30 @@ def test_two_trainings_on_one_folder_one_is_refused(tmp_path):
     assert [(r["episode"], r["seed"]) for r in rows] == [(0, 0), (1, 0)]
 
 
+def test_a_signal_during_the_first_compile_exits_143_with_a_way_on(tmp_path):
+    """SIGTERM while the first chunk compiles (seconds after run.json is
+    written; the tiny run's compile takes longer): exit 143, never a crash in
+    the interpreter's teardown (-11), one line saying how to go on, and the
+    folder it names resumes."""
+    import signal
+    import time
+
+    out = tmp_path / "early"
+    cmd = [sys.executable, "-m", "dsrl_jax", "train", "--out", str(out), *TINY]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 300
+    while not (out / "run.json").exists() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    time.sleep(3.0)
+    proc.send_signal(signal.SIGTERM)
+    rc = proc.wait(timeout=300)
+    stdout = proc.stdout.read()
+    assert rc == 143, (rc, stdout, proc.stderr.read())
+    assert f"--resume {out} trains it from episode 0" in stdout.strip().splitlines()[-1]
+    assert cli.main(["train", "--resume", str(out)]) == 0
+    assert len(runner.read_metrics(out)) == 2
+
+
 def test_a_held_lock_refuses_train_resume_and_force(finished, tmp_path, capsys):
     run_dir = copy_run(finished, tmp_path / "held")
     lock = runner._FolderLock(run_dir)
@@ -197,3 +221,13 @@ def test_a_policy_refuses_a_seed_it_does_not_have(finished):
     for bad in (-1, 1, 1.0, True):
         with pytest.raises(ValueError, match="seed"):
             policy.act_x(np.zeros(3, np.float32), seed=bad)
+
+
+def test_a_chunk_larger_than_memory_is_refused_before_it_runs(tmp_path, capsys, monkeypatch):
+    """XLA's count of the compiled chunk's buffers against the machine's
+    memory (here made 1 KiB, below any chunk's parameters): one line, exit 2,
+    and no folder left behind by the refused run."""
+    monkeypatch.setattr(runner, "_physical_memory", lambda: 1024)
+    out = tmp_path / "big"
+    one_line_exit_2(["train", "--out", str(out), *TINY], capsys, "GiB")
+    assert not out.exists()

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import os
 import sys
 import time
 from pathlib import Path
@@ -191,10 +192,19 @@ def main(argv=None) -> int:
     try:
         if getattr(args, "seeds", None) is not None and args.seeds < 1:
             raise UsageError(f"--seeds must be >= 1, got {args.seeds}")
-        return args.func(args)
+        code = args.func(args)
     except UsageError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    if argv is None and code in (130, 143):
+        # An interrupt can land while XLA is compiling; tearing the
+        # interpreter down with that compile's objects half built segfaults
+        # (exit -11 after the files were written). Everything is on disk, so
+        # the program ends here without the teardown.
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    return code
 
 
 if __name__ == "__main__":

@@ -238,6 +238,33 @@ def _restore_aside(run_dir: Path, aside: Path | None) -> None:
     os.replace(aside, run_dir)
 
 
+def _report_interrupt(run_dir: Path, aside: Path | None, log) -> None:
+    """One line saying what an interrupted run left and how to go on.
+
+    Reads the checkpoint without moving it (``recover_checkpoint`` does that
+    on ``--resume``): the newest complete save is the one a resume restores.
+    """
+    saved = []
+    for name in ("", ".tmp", ".old"):
+        ckpt = run_dir / (CHECKPOINT + name)
+        if _complete(ckpt):
+            try:
+                saved.append(json.loads((ckpt / "meta.json").read_text())["episodes_done"])
+            except (OSError, ValueError, KeyError, TypeError):
+                saved.append("?")
+            break
+    if aside is not None:
+        log(f"interrupted before the first checkpoint; the replaced run is back in {run_dir}")
+    elif not (run_dir / "run.json").exists():
+        log(f"interrupted before training started; {run_dir} holds no run")
+    elif saved:
+        log(f"interrupted: checkpoint after episode {saved[0]} kept in {run_dir}; continue "
+            f"with --resume {run_dir}")
+    else:
+        log(f"interrupted before the first checkpoint; --resume {run_dir} trains it from "
+            "episode 0")
+
+
 def run(config: Config, run_dir, seeds: int = 3, base_seed: int = 0, resume: bool = False,
         force: bool = False, progress: bool = True, log=print, progress_fn=None) -> dict:
     """Train ``seeds`` independent learners, checkpointing after every chunk.
@@ -256,6 +283,7 @@ def run(config: Config, run_dir, seeds: int = 3, base_seed: int = 0, resume: boo
     _check_out_path(run_dir)
     if resume and not run_dir.is_dir():
         raise RunError(f"cannot resume: {run_dir} does not exist")
+    created = not run_dir.exists()
     lock = _FolderLock(run_dir)
     aside = None
     try:
@@ -265,6 +293,18 @@ def run(config: Config, run_dir, seeds: int = 3, base_seed: int = 0, resume: boo
             lock = _FolderLock(run_dir)
         return _run(config, run_dir, seeds, base_seed, resume, progress, log, aside,
                     progress_fn)
+    except KeyboardInterrupt:
+        # Anywhere after the folder exists: set-up, the first compile, a chunk.
+        _report_interrupt(run_dir, aside, log)
+        _restore_aside(run_dir, aside)
+        raise
+    except RunError:
+        # Refused before anything was trained (e.g. a chunk too large for
+        # memory): a folder this call created holds nothing worth keeping.
+        if created and not recover_checkpoint(run_dir):
+            shutil.rmtree(run_dir, ignore_errors=True)
+        _restore_aside(run_dir, aside)
+        raise
     except BaseException:
         _restore_aside(run_dir, aside)
         raise
@@ -310,6 +350,7 @@ def _run(config, run_dir, seeds, base_seed, resume, progress, log, aside, progre
             t = time.perf_counter()
             compiled[length] = chunk_fn.lower(state, jnp.int32(0), length).compile()
             compile_seconds += time.perf_counter() - t
+            _check_memory(compiled[length], config)
         return compiled[length]
 
     bar = ProgressBar(config.episodes, done, progress)
@@ -336,13 +377,6 @@ def _run(config, run_dir, seeds, base_seed, resume, progress, log, aside, progre
             progress_fn(done, {**metrics, "steps_per_s": steps_per_s})
     except KeyboardInterrupt:
         bar.close()
-        if aside is not None:
-            log(f"interrupted before the first checkpoint; the replaced run is back in {run_dir}")
-        elif any(_complete(run_dir / (CHECKPOINT + x)) for x in ("", ".tmp", ".old")):
-            log(f"interrupted: checkpoint after episode {done} kept in {run_dir}; continue with "
-                f"--resume {run_dir}")
-        else:
-            log(f"interrupted before the first checkpoint; nothing of {run_dir} to resume")
         raise
     bar.close()
     summary = summarise(run_dir, config, seeds, compile_seconds, elapsed)
@@ -373,6 +407,32 @@ class ProgressBar:
 
     def close(self) -> None:
         self._bar.close()
+
+
+def _physical_memory() -> int | None:
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):  # not a POSIX system
+        return None
+
+
+def _check_memory(executable, config: Config) -> None:
+    """Refuse a chunk whose compiled program needs more memory than the
+    machine has (XLA's own count of its buffers), before it runs: the
+    episode scans keep per-step arrays, so a long ``env.horizon`` grows them
+    without bound, and running out of memory mid-chunk loses the chunk."""
+    total = _physical_memory()
+    try:
+        stats = executable.memory_analysis()
+        need = (stats.temp_size_in_bytes + stats.argument_size_in_bytes
+                + stats.output_size_in_bytes - stats.alias_size_in_bytes)
+    except (AttributeError, NotImplementedError, RuntimeError):  # backend without the count
+        return
+    if total is not None and need > total:
+        raise RunError(f"one chunk needs {need / 2**30:.1f} GiB (env.horizon {config.env_config.horizon}, "
+                       f"buffer_capacity {config.buffer_capacity}, chunk_episodes "
+                       f"{config.chunk_episodes}, all seeds); this machine has "
+                       f"{total / 2**30:.1f} GiB")
 
 
 def _check_finite(metrics, first_episode: int) -> None:
