@@ -429,8 +429,9 @@ def _check_memory(executable, config: Config) -> None:
     except (AttributeError, NotImplementedError, RuntimeError):  # backend without the count
         return
     if total is not None and need > total:
-        raise RunError(f"one chunk needs {need / 2**30:.1f} GiB (env.horizon {config.env_config.horizon}, "
-                       f"buffer_capacity {config.buffer_capacity}, chunk_episodes "
+        raise RunError(f"one chunk needs {need / 2**30:.1f} GiB (env.horizon "
+                       f"{config.env_config.horizon}, buffer_capacity {config.buffer_capacity}, "
+                       f"chunk_episodes "
                        f"{config.chunk_episodes}, all seeds); this machine has "
                        f"{total / 2**30:.1f} GiB")
 
