@@ -18,7 +18,7 @@ install:
 	.venv/bin/pip install -e ".[dev,bench]"
 
 test:
-	$(PY) -m pytest -q -m "not slow"
+	$(PY) -m pytest -q -m "not slow" -n 2 --dist loadscope
 
 test-slow:
 	$(PY) -m pytest -q -m slow

@@ -25,6 +25,9 @@ SCHEMA_VERSION = 2
 # A replay buffer larger than this per seed is refused before compiling, with
 # its size in the message, rather than failing in the allocator.
 MAX_BUFFER_GIB = 8
+# The names of omega's ascent objectives; dro.OBJECTIVES implements each
+# (dro depends on this module, so the names live here).
+OMEGA_OBJECTIVES = ("return", "slack")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,6 +48,10 @@ class Config:
             ``omega_normalize``); must be > 0.
         omega_steps: ascent steps at the end of each episode (dsrl only).
         omega_samples: prior samples w0 (from the buffer) per ascent step.
+        omega_objective: what the ascent maximises, a key of
+            ``dro.OBJECTIVES``: ``return`` (the paper's eq. loss) or
+            ``slack`` (the shield's correction over replay states).
+        omega_states: replay states per ascent step of ``slack``.
         omega_normalize: normalised-gradient ascent (see ``dro.ascent_step``).
         eval_episodes: deterministic evaluation rollouts per training episode
             (their success and violations are the run's reported figures).
@@ -61,6 +68,8 @@ class Config:
     omega_lr: float = 0.05
     omega_steps: int = 1
     omega_samples: int = 4
+    omega_objective: str = "return"
+    omega_states: int = 256
     omega_normalize: bool = True
     eval_episodes: int = 1
 
@@ -74,8 +83,11 @@ class Config:
             raise ValueError(f"env_config must be a {self.env} config")
         if self.shield not in MODES:
             raise ValueError(f"unknown shield {self.shield!r}; valid: {', '.join(MODES)}")
+        if self.omega_objective not in OMEGA_OBJECTIVES:
+            raise ValueError(f"unknown omega_objective {self.omega_objective!r}; valid: "
+                             f"{', '.join(OMEGA_OBJECTIVES)}")
         for name in ("episodes", "chunk_episodes", "buffer_capacity", "omega_samples",
-                     "eval_episodes"):
+                     "omega_states", "eval_episodes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)}")
         if self.omega_steps < 0:

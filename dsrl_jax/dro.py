@@ -9,9 +9,11 @@ and proj), owned here as an optax-style pair of pure functions.
   episode's projected gradient ascent on an objective, each step
   ``w <- Proj_B(w + alpha g / ||g||)`` (eq. GAupdate, normalised).
 
-An objective is a function ``(omega, context) -> loss`` of ``OBJECTIVES``;
-``return_loss`` is the paper's eq. loss over differentiable rollouts. A new
-objective is a new function here, not an edit of the trainer.
+An objective is a function ``(omega, context) -> loss`` of ``OBJECTIVES``,
+chosen by ``config.omega_objective``: ``return`` is the paper's eq. loss over
+differentiable rollouts (``return_loss``); ``slack`` is the shield's own value
+over replay states (``slack_loss``), which sees safety where the return does
+not. A new objective is a new function here, not an edit of the trainer.
 """
 
 from __future__ import annotations
@@ -22,12 +24,13 @@ import jax
 import jax.numpy as jnp
 
 from dsrl_jax import ball, rollout
+from dsrl_jax import shield as shield_lib
 from dsrl_jax.ball import project_ball, sample_in_ball
 from dsrl_jax.buffer import buffer_sample
 from dsrl_jax.policy import make_actor
 
 __all__ = ["OBJECTIVES", "WorstCase", "ascent_step", "make_worst_case", "project_ball",
-           "return_loss", "sample_in_ball"]
+           "return_loss", "sample_in_ball", "slack_loss"]
 
 
 def ascent_step(omega, grad, center, rho, lr, normalize: bool = True):
@@ -56,6 +59,27 @@ def return_loss(env, actor, shield_params, gamma, omega, x0s, omega0s, horizon=N
     return jnp.mean(jax.vmap(one)(x0s, omega0s))
 
 
+def slack_loss(env, actor, shield_params, omega, xs, obs):
+    """The shield's own value over states: ``mean_i ||u_R(x_i; omega) - u_i||^2``.
+
+    ``u_i = clip(actor(obs_i))`` is the policy's proposal and ``u_R`` the
+    shield's answer for rows built with ``omega``. The QP's optimal value grows
+    as its feasible set shrinks, so its omega-gradient (by the envelope
+    theorem ``-2 sum_j lam_j grad_omega b_j`` per state) tightens exactly the
+    rows that are active: maximising it moves omega towards the disturbance
+    that makes the shield work hardest where the policy goes, without a
+    rollout. Differentiable through the QP's implicit gradient.
+    """
+    lo, hi = env.action_low, env.action_high
+
+    def one(x, o):
+        u = jnp.clip(actor(o), lo, hi)
+        u_r, _ = shield_lib.rectify(u, x, omega, env, shield_params)
+        return jnp.sum(jnp.square(u_r - u))
+
+    return jnp.mean(jax.vmap(one)(xs, obs))
+
+
 class Context(NamedTuple):
     """What an objective may read: the run's config and env, the learner's
     state, the replay buffer and a PRNG key."""
@@ -77,7 +101,15 @@ def _return_objective(omega, ctx: Context):
     return return_loss(ctx.env, actor, cfg.shield_params, cfg.ddpg.gamma, omega, x0s, omega0s)
 
 
-OBJECTIVES = {"return": _return_objective}
+def _slack_objective(omega, ctx: Context):
+    """``slack_loss`` at ``omega_states`` replay states under the current actor."""
+    cfg = ctx.config
+    batch = buffer_sample(ctx.buffer, ctx.key, cfg.omega_states)
+    actor = make_actor(cfg, ctx.learner.actor_params)
+    return slack_loss(ctx.env, actor, cfg.shield_params, omega, batch.x, batch.obs)
+
+
+OBJECTIVES = {"return": _return_objective, "slack": _slack_objective}
 
 
 class WorstCase(NamedTuple):
@@ -87,12 +119,13 @@ class WorstCase(NamedTuple):
     update: callable  # (omega, learner, buffer, key) -> (omega, last loss)
 
 
-def make_worst_case(config, env, objective: str = "return") -> WorstCase:
-    """omega's ``init`` and ``update`` for ``config`` (dsrl learns it; other
-    modes, or ``omega_steps = 0``, keep the prior mean)."""
+def make_worst_case(config, env) -> WorstCase:
+    """omega's ``init`` and ``update`` for ``config`` (dsrl learns it by
+    ascent on ``OBJECTIVES[config.omega_objective]``; other modes, or
+    ``omega_steps = 0``, keep the prior mean)."""
     center, rho = env.disturbance_mean, config.rho
     learn = config.shield == "dsrl" and config.omega_steps > 0
-    loss_fn = OBJECTIVES[objective]
+    loss_fn = OBJECTIVES[config.omega_objective]
 
     def init(key):
         if not learn:

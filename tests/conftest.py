@@ -1,10 +1,18 @@
 """Shared test fixtures. x64 is enabled per test via `jax.experimental.enable_x64`,
 never globally, so float32 behaviour is what the library ships."""
 import os
+import tempfile
 
 import pytest
 
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+# One persistent compilation cache per test run, shared by the xdist workers
+# and the subprocesses tests start: the many tiny trainings compile the same
+# programs, and a cached executable is the same executable (same numbers).
+# Tests of the cache itself point JAX elsewhere.
+_RUN = os.environ.get("PYTEST_XDIST_TESTRUNUID") or f"pid{os.getpid()}"
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
+                      os.path.join(tempfile.gettempdir(), "dsrl_jax-test-xla", _RUN))
 
 from dsrl_jax import configs  # noqa: E402
 

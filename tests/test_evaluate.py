@@ -117,6 +117,7 @@ def test_dro_bad_config_exits_2(override, match, capsys):
     assert len(err.splitlines()) == 1 and match in err
 
 
+@pytest.mark.slow  # a process pool: two fresh interpreters, each compiling
 def test_compare_in_two_processes_gives_the_numbers_of_one(tiny, tmp_path):
     """jobs=2 trains modes in spawned processes: same numbers as in-process; a
     folder trained with another config is retrained, an up-to-date one reused."""

@@ -17,10 +17,11 @@ SEEDS = 2
 @pytest.fixture(scope="module")
 def trained():
     out = {}
-    for mode in ("nominal", "dsrl"):
-        cfg = configs.get("probe").override(shield=mode)
+    for name, mode, objective in (("nominal", "nominal", "return"), ("dsrl", "dsrl", "return"),
+                                  ("slack", "dsrl", "slack")):
+        cfg = configs.get("probe").override(shield=mode, omega_objective=objective)
         state, metrics = jax.jit(jax.vmap(make_train(cfg)))(runner.seed_keys(0, SEEDS))
-        out[mode] = (cfg, state, jax.device_get(metrics))
+        out[name] = (cfg, state, jax.device_get(metrics))
     return out
 
 
@@ -40,8 +41,31 @@ def test_the_loss_grows_with_the_assumed_push_so_its_maximum_is_c_plus_rho():
     assert np.all(np.diff(values) >= 0) and values[-1] > values[0]
 
 
-def test_omega_reaches_the_analytic_worst_case(trained):
-    cfg, state, metrics = trained["dsrl"]
+def test_the_shields_correction_grows_with_the_assumed_push_to_its_closed_form():
+    """slack_loss on the probe: the row is u <= kappa h - w_hat, so a full push
+    u = 1 at h = wall - x is moved to min(1, kappa h - w_hat) (feasible while
+    kappa h - w_hat >= -1, true here), a squared correction of
+    max(0, 1 - kappa h + w_hat)^2: nondecreasing in w_hat, largest at c + rho,
+    the same worst case as the return's."""
+    cfg = configs.get("probe").override(shield="dsrl", omega_objective="slack")
+    env = cfg.make_env()
+    xs = jnp.linspace(0.7, 1.0, 4)[:, None]
+    obs = jax.vmap(env.observation)(xs)
+    push = lambda obs: jnp.ones(1)  # noqa: E731 - the unshielded optimum: full push
+    loss = jax.jit(jax.vmap(lambda om: dro.slack_loss(env, push, cfg.shield_params, om, xs,
+                                                       obs)))
+    omegas = jnp.linspace(-cfg.rho, cfg.rho, 13)[:, None]
+    values = np.asarray(loss(omegas))
+    h = env.config.wall - np.asarray(xs[:, 0], np.float64)
+    want = [np.mean(np.maximum(0.0, 1.0 - cfg.kappa * h + w) ** 2) for w in np.asarray(omegas)]
+    # float32 rows and QP on O(1) numbers: a few eps of the O(1) correction.
+    np.testing.assert_allclose(values, want, rtol=0, atol=32 * np.finfo(np.float32).eps)
+    assert np.all(np.diff(values) >= 0) and values[-1] > values[0]
+
+
+@pytest.mark.parametrize("name", ["dsrl", "slack"])
+def test_omega_reaches_the_analytic_worst_case(trained, name):
+    cfg, state, metrics = trained[name]
     center = cfg.make_env().disturbance_mean
     # The normalised ascent moves 0.05 per episode, so from anywhere in the
     # ball (diameter 0.6) it needs at most 12 episodes once the shield acts;
@@ -81,3 +105,23 @@ def test_the_learned_policy_rests_at_the_shielded_optimum(trained):
         rest = env.config.wall - cfg.rho / cfg.kappa
         assert abs(float(traj.states[-1, 0]) - rest) < 0.05
         assert float(jnp.min(traj.barriers)) >= 0.0
+
+
+def test_slack_leaves_an_optimistic_start_within_ten_ascent_steps(trained):
+    """From omega = c - rho, the most optimistic belief (the start that traps
+    the return objective when its rollouts never meet the wall), ten of the
+    episode-end ascent steps of 0.05 reach the pessimistic half omega >= c
+    (six would, if each step moves the full 0.05): the replay states near the
+    wall keep the slack's gradient non-zero there."""
+    cfg, state, _ = trained["slack"]
+    env = cfg.make_env()
+    worst_case = dro.make_worst_case(cfg, env)
+    center = env.disturbance_mean
+    for seed in range(SEEDS):
+        learner, buffer = jax.tree.map(lambda leaf, s=seed: leaf[s],
+                                       (state.learner, state.buffer))
+        omega = center - cfg.rho
+        update = jax.jit(worst_case.update)
+        for k in jax.random.split(jax.random.PRNGKey(seed), 10):
+            omega, _ = update(omega, learner, buffer, k)
+        assert float(omega[0]) >= float(center[0])

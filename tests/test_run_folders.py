@@ -176,9 +176,17 @@ def test_an_out_that_cannot_be_a_folder_exits_2(where, match, tmp_path, capsys):
     ("env.action_low=(nan, -1.0, -1.0)", "env.action_low"),
     ("omega_steps=1.5", "omega_steps must be an integer"),
     ("buffer_capacity=1000000000", "GiB"),
+    ("omega_objective=regret", "valid: return, slack"),
+    ("omega_states=0", "omega_states"),
 ])
 def test_bad_values_name_their_field(override, match, capsys):
     one_line_exit_2(["train", "--set", override], capsys, match)
+
+
+def test_every_omega_objective_name_has_its_function():
+    from dsrl_jax import dro
+
+    assert tuple(dro.OBJECTIVES) == configs.OMEGA_OBJECTIVES
 
 
 @pytest.mark.parametrize("text, value", [("false", False), ("False", False), ("TRUE", True)])
@@ -231,3 +239,37 @@ def test_a_chunk_larger_than_memory_is_refused_before_it_runs(tmp_path, capsys, 
     out = tmp_path / "big"
     one_line_exit_2(["train", "--out", str(out), *TINY], capsys, "GiB")
     assert not out.exists()
+
+
+@pytest.mark.slow  # two fresh interpreters outside the test cache
+def test_a_second_cli_run_loads_its_compiled_chunk_from_the_cache(tmp_path):
+    """The command line's persistent compilation cache ($DSRL_JAX_CACHE): the
+    first run fills it, the second loads the same executables and so gives
+    the same numbers."""
+    import os
+
+    from dsrl_jax.experiment import xla_cache
+
+    cache = tmp_path / "xla"
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    env[xla_cache.ENV_VAR] = str(cache)
+    rows = []
+    for name in ("first", "second"):
+        cmd = [sys.executable, "-m", "dsrl_jax", "train", "--out", str(tmp_path / name), *TINY]
+        done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+        assert done.returncode == 0, done.stderr
+        assert any(cache.iterdir())
+        rows.append([[r[c] for c in runner.METRIC_COLUMNS if c != "steps_per_s"]
+                     for r in runner.read_metrics(tmp_path / name)])
+    assert rows[0] == rows[1]
+
+
+def test_the_cache_is_off_or_left_to_jax_when_asked(tmp_path):
+    from dsrl_jax.experiment import xla_cache
+
+    assert xla_cache.enable({xla_cache.ENV_VAR: "off"}) is None
+    theirs = str(tmp_path / "theirs")
+    assert str(xla_cache.enable({"JAX_COMPILATION_CACHE_DIR": theirs})) == theirs
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    assert xla_cache.enable({xla_cache.ENV_VAR: str(blocker / "sub")}) is None

@@ -260,6 +260,7 @@ def test_divergence_stops_with_seed_and_episode(tiny, tmp_path):
         runner.run(cfg, tmp_path / "nan", seeds=2, progress=False)
 
 
+@pytest.mark.slow  # two fresh interpreters with forced host devices, each compiling
 def test_sharded_seeds_match_one_device(tiny, tmp_path):
     script = textwrap.dedent(f"""
         import json, sys, jax, numpy as np

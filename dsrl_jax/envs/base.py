@@ -23,7 +23,7 @@ import jax.numpy as jnp
 # (warp) that is not installed; that is not the user's concern, so the
 # import's stdout is dropped (errors still raise).
 with contextlib.redirect_stdout(io.StringIO()):
-    from brax.envs.base import Env, State
+    from brax.envs.base import Env, State, Wrapper  # noqa: F401 - for ShieldWrapper
 
 from dsrl_jax.validate import check_fields  # noqa: E402
 
@@ -345,7 +345,11 @@ class ControlAffineEnv(Env, abc.ABC):
         )
 
     def _metrics(self, x: jax.Array) -> dict[str, jax.Array]:
+        """Per-step safety metrics; brax's ``EpisodeWrapper`` sums them over
+        an episode, so ``violation`` becomes its count of unsafe steps."""
+        h_min = jnp.min(self.barriers(x))
         return {
-            "h_min": jnp.min(self.barriers(x)),
+            "h_min": h_min,
             "goal_distance": self.goal_distance(x),
+            "violation": (h_min < 0).astype(x.dtype),
         }

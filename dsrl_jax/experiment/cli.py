@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 from dsrl_jax import configs, envs, evaluate
-from dsrl_jax.experiment import compare, interrupts, runner
+from dsrl_jax.experiment import compare, interrupts, runner, xla_cache
 from dsrl_jax.policy import PolicyFileError
 from dsrl_jax.shield import MODES
 
@@ -189,6 +189,7 @@ def main(argv=None) -> int:
     args = parser().parse_args(argv)
     if argv is None:  # run as a program: SIGTERM stops it like Ctrl-C (exit 143)
         interrupts.interrupt_on_sigterm()
+        xla_cache.enable()
     try:
         if getattr(args, "seeds", None) is not None and args.seeds < 1:
             raise UsageError(f"--seeds must be >= 1, got {args.seeds}")

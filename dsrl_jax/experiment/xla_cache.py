@@ -1,0 +1,45 @@
+"""A persistent XLA compilation cache for the command line.
+
+Compiling a training chunk is most of a short run's wall time (~30 s for a
+default config on a 2-core CPU). JAX can store compiled executables on disk,
+keyed by the program, the compile options and the jax/jaxlib versions, so a
+second run of the same program loads it instead of compiling; the executable
+is the same, and so are the numbers.
+
+The command line turns it on (the library never changes JAX's global
+configuration): ``$DSRL_JAX_CACHE`` names the folder (``off`` disables it),
+default ``~/.cache/dsrl_jax/xla``. A cache JAX was already given through its
+own ``JAX_COMPILATION_CACHE_DIR`` is left as it is.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import jax
+
+ENV_VAR = "DSRL_JAX_CACHE"
+DEFAULT_DIR = Path.home() / ".cache" / "dsrl_jax" / "xla"
+# Oldest entries are evicted beyond this size (a default chunk is ~1 MB).
+MAX_BYTES = 2 * 2**30
+
+
+def enable(env=os.environ) -> Path | None:
+    """Turns the cache on as the module docstring says; returns its folder
+    (None when it is off)."""
+    if env.get("JAX_COMPILATION_CACHE_DIR"):
+        return Path(env["JAX_COMPILATION_CACHE_DIR"])
+    value = env.get(ENV_VAR, "")
+    if value.lower() == "off":
+        return None
+    folder = Path(value) if value else DEFAULT_DIR
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError:  # an unwritable home: run without the cache
+        return None
+    jax.config.update("jax_compilation_cache_dir", str(folder))
+    jax.config.update("jax_compilation_cache_max_size", MAX_BYTES)
+    # Worker processes (``compare --jobs``) read it from the environment.
+    env["JAX_COMPILATION_CACHE_DIR"] = str(folder)
+    return folder
