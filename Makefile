@@ -21,7 +21,7 @@ test:
 	$(PY) -m pytest -q -m "not slow" -n 2 --dist loadscope
 
 test-slow:
-	$(PY) -m pytest -q -m slow
+	$(PY) -m pytest -q -m slow -n 2
 
 lint:
 	.venv/bin/ruff check dsrl_jax tests experiments benchmarks

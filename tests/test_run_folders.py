@@ -267,6 +267,7 @@ def test_a_second_cli_run_loads_its_compiled_chunk_from_the_cache(tmp_path):
 def test_the_cache_is_off_or_left_to_jax_when_asked(tmp_path):
     from dsrl_jax.experiment import xla_cache
 
+    assert xla_cache.enable({}) is None  # opt-in
     assert xla_cache.enable({xla_cache.ENV_VAR: "off"}) is None
     theirs = str(tmp_path / "theirs")
     assert str(xla_cache.enable({"JAX_COMPILATION_CACHE_DIR": theirs})) == theirs

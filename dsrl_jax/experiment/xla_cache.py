@@ -6,10 +6,14 @@ keyed by the program, the compile options and the jax/jaxlib versions, so a
 second run of the same program loads it instead of compiling; the executable
 is the same, and so are the numbers.
 
-The command line turns it on (the library never changes JAX's global
-configuration): ``$DSRL_JAX_CACHE`` names the folder (``off`` disables it),
-default ``~/.cache/dsrl_jax/xla``. A cache JAX was already given through its
-own ``JAX_COMPILATION_CACHE_DIR`` is left as it is.
+It is opt-in: ``$DSRL_JAX_CACHE=DIR`` turns it on for the command line (the
+library never changes JAX's global configuration); unset or ``off``, nothing
+is cached. A cache JAX was already given through its own
+``JAX_COMPILATION_CACHE_DIR`` is left as it is. Give each machine its own
+folder: XLA's CPU executables are compiled for the host's instruction set,
+and jax 0.9's loader only warns (on stderr, a long line per executable, even
+on the machine that wrote them) when the features differ, so an executable
+from another CPU in a shared home folder can die with SIGILL.
 """
 
 from __future__ import annotations
@@ -20,7 +24,6 @@ from pathlib import Path
 import jax
 
 ENV_VAR = "DSRL_JAX_CACHE"
-DEFAULT_DIR = Path.home() / ".cache" / "dsrl_jax" / "xla"
 # Oldest entries are evicted beyond this size (a default chunk is ~1 MB).
 MAX_BYTES = 2 * 2**30
 
@@ -31,9 +34,9 @@ def enable(env=os.environ) -> Path | None:
     if env.get("JAX_COMPILATION_CACHE_DIR"):
         return Path(env["JAX_COMPILATION_CACHE_DIR"])
     value = env.get(ENV_VAR, "")
-    if value.lower() == "off":
+    if not value or value.lower() == "off":
         return None
-    folder = Path(value) if value else DEFAULT_DIR
+    folder = Path(value)
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError:  # an unwritable home: run without the cache
