@@ -35,18 +35,27 @@ def pow2(e: jax.Array, dt) -> jax.Array:
     return jax.lax.bitcast_convert_type(field << jnp.asarray(fi.nmant, ity), dt)
 
 
+def fold(op, x: jax.Array, init) -> jax.Array:
+    """op-reduction of x's last (static, <= 8) axis, unrolled from `init`.
+
+    Elementwise ops fuse into the kernel that consumes them, where a reduce
+    is a kernel of its own: on the k = 1 hot path (a couple of dozen tiny
+    kernels per call) each one costs several percent.
+    """
+    out = jnp.full(x.shape[:-1], init, x.dtype)
+    for i in range(x.shape[-1]):
+        out = op(out, x[..., i])
+    return out
+
+
 def row_scale(A: jax.Array) -> jax.Array:
     """2^-e_j per row of A (k, m), e_j the binade of max_i |A_ji|.
 
     Multiplying a row by it is exact and brings its largest entry to
     [1/2, 1), so the row's squares neither overflow nor underflow. The max
-    is unrolled over the (static, <= 8) columns: elementwise ops fuse into
-    their consumers, where a reduce is a kernel of its own.
+    is a `fold`, not a reduce, for the same fusion.
     """
-    mx = jnp.abs(A[:, 0])
-    for i in range(1, A.shape[1]):
-        mx = jnp.maximum(mx, jnp.abs(A[:, i]))
-    return pow2(-binade(mx), A.dtype)
+    return pow2(-binade(fold(jnp.maximum, jnp.abs(A), 0.0)), A.dtype)
 
 
 def box_pattern(w: jax.Array, lo: jax.Array, hi: jax.Array) -> tuple[jax.Array, ...]:

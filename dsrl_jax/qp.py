@@ -105,21 +105,8 @@ def _check(u_ref, A, b, lo, hi):
     return k, m
 
 
-def _fold(op, x: jax.Array, init) -> jax.Array:
-    """op-reduction of x's last (static, <= 8) axis, unrolled from `init`.
-
-    Elementwise ops fuse into the kernel that consumes them, where a reduce
-    is a kernel of its own: on the k = 1 hot path (a couple of dozen tiny
-    kernels per call) each one costs several percent.
-    """
-    out = jnp.full(x.shape[:-1], init, x.dtype)
-    for i in range(x.shape[-1]):
-        out = op(out, x[..., i])
-    return out
-
-
 def _all_last(x: jax.Array) -> jax.Array:
-    return _fold(jnp.logical_and, x, True)
+    return _qp_kkt.fold(jnp.logical_and, x, True)
 
 
 def _solve_rows(u_ref, A, b, lo, hi, e_row):
@@ -297,8 +284,9 @@ def solve(u_ref: jax.Array, A: jax.Array, b: jax.Array, lo: jax.Array,
     lo_c, hi_c = jnp.where(coord_ok, lo, point), jnp.where(coord_ok, hi, point)
     u_c = jnp.where(fin(u_ref), u_ref, 0.5 * lo_c + 0.5 * hi_c)
     A_c, b_c = jnp.where(row_ok[:, None], A, 0.0), jnp.where(row_ok, b, 0.0)
-    scale = _fold(jnp.maximum, jnp.maximum(jnp.abs(u_c), jnp.maximum(jnp.abs(lo_c), jnp.abs(hi_c))),
-                  0.0)
+    fold = _qp_kkt.fold
+    size = jnp.maximum(jnp.abs(u_c), jnp.maximum(jnp.abs(lo_c), jnp.abs(hi_c)))
+    scale = fold(jnp.maximum, size, 0.0)
     if k <= 1:
         # k = 0, 1 (the hot path) run on the data as given, and where it is
         # ill posed their answer is replaced by the fallback action: no
@@ -331,8 +319,8 @@ def solve(u_ref: jax.Array, A: jax.Array, b: jax.Array, lo: jax.Array,
         # problem is solved like any other.
         e_row = _qp_kkt.binade(sg(jnp.max(jnp.abs(jnp.concatenate([A_c, b_c[:, None]], axis=1)),
                                           axis=1)))
-        to_raw, inv_c = _qp_kkt.pow2(-e_row, dt), _qp_kkt.pow2(e_row, dt)
-        A_s, b_s = A_c * to_raw[:, None], b_c * to_raw
+        c_row, inv_c = _qp_kkt.pow2(-e_row, dt), _qp_kkt.pow2(e_row, dt)
+        A_s, b_s = A_c * c_row[:, None], b_c * c_row
         # Materialised (see `_solve_rows`): the kernels then round as on raw rows.
         p = list(jax.lax.optimization_barrier(tuple(sg(x) for x in (u_c, A_s, b_s, lo_c, hi_c))))
         u0, lam0, feasible, slack_s, scale = _solve_rows(*p, e_row)
@@ -353,15 +341,15 @@ def solve(u_ref: jax.Array, A: jax.Array, b: jax.Array, lo: jax.Array,
     r_s = rows_p[0] @ u0 + rows_p[1]
     u_ok, lam_ok = fin(u0), fin(lam0)
     finite = _all_last(u_ok) & _all_last(lam_ok)
-    tau = CERT_EPS * jnp.finfo(dt).eps * (_fold(jnp.add, jnp.abs(rows_p[0]), 0.0) * scale
+    tau = CERT_EPS * jnp.finfo(dt).eps * (fold(jnp.add, jnp.abs(rows_p[0]), 0.0) * scale
                                           + jnp.abs(rows_p[1]))
     ok = well_posed & finite
     feasible = feasible & _all_last(r_s >= -tau) & ok
     box_c = jnp.clip(u_c, lo_c, hi_c)
     lam0 = jnp.where(lam_ok, lam0, 0.0)
     if k >= 2:
-        u0, lam0 = jnp.where(u_ok, u0, box_c), lam0 * to_raw
-        u, lam = _attach(u_c, A_c, b_c, lo_c, hi_c, u0, lam0, sg(to_raw))
+        u0, lam0 = jnp.where(u_ok, u0, box_c), lam0 * c_row
+        u, lam = _attach(u_c, A_c, b_c, lo_c, hi_c, u0, lam0, sg(c_row))
     else:
         # The derivative rule runs on the data as given (no select in its
         # loops either); it meets no non-finite number (`_qp_kkt.pattern_jvp`),

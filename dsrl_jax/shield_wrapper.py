@@ -12,10 +12,11 @@ to ``state.metrics``:
   or fail-closed fallback action was applied, docs/qp.md);
 - ``h_min`` (already the env's): the smallest barrier value after the step.
 
-brax's wrappers average metrics over an episode (``EvalWrapper``), so these
-read as per-step rates. The wrapper is a pure function of the state: it can
-sit under brax's ``EpisodeWrapper``/``VmapWrapper``/``AutoResetWrapper``,
-which its ``train`` functions add themselves.
+brax's ``EpisodeWrapper`` sums metrics over an episode, so intervention,
+infeasibility and the env's ``violation`` come out as counts of steps. The
+wrapper is a pure function of the state: it can sit under brax's
+``EpisodeWrapper``/``VmapWrapper``/``AutoResetWrapper``, which its ``train``
+functions add themselves.
 """
 
 from __future__ import annotations
@@ -88,10 +89,9 @@ class ShieldWrapper(Wrapper):
         scale = jnp.maximum(jnp.max(jnp.abs(u_box)), 1.0)
         moved = correction > _MOVED_EPS * jnp.finfo(x.dtype).eps * scale
         nxt = self.env.step(state, u_r)
-        one, zero = jnp.ones((), x.dtype), jnp.zeros((), x.dtype)
         return nxt.replace(metrics={
             **nxt.metrics,
-            "shield_intervention": jnp.where(moved, one, zero),
+            "shield_intervention": moved.astype(x.dtype),
             "shield_correction": correction.astype(x.dtype),
-            "shield_infeasible": jnp.where(info.feasible, zero, one),
+            "shield_infeasible": (~info.feasible).astype(x.dtype),
         })

@@ -117,11 +117,11 @@ def test_slack_leaves_an_optimistic_start_within_ten_ascent_steps(trained):
     env = cfg.make_env()
     worst_case = dro.make_worst_case(cfg, env)
     center = env.disturbance_mean
+    update = jax.jit(worst_case.update)
     for seed in range(SEEDS):
         learner, buffer = jax.tree.map(lambda leaf, s=seed: leaf[s],
                                        (state.learner, state.buffer))
         omega = center - cfg.rho
-        update = jax.jit(worst_case.update)
         for k in jax.random.split(jax.random.PRNGKey(seed), 10):
             omega, _ = update(omega, learner, buffer, k)
         assert float(omega[0]) >= float(center[0])

@@ -2,15 +2,19 @@
 with exit code 2 for every file or input problem (never a traceback)."""
 
 import json
+import os
+import shutil
+import signal
 import subprocess
 import sys
+import time
 
 import jax
 import numpy as np
 import pytest
 
-from dsrl_jax import configs
-from dsrl_jax.experiment import cli, compare, runner
+from dsrl_jax import configs, dro
+from dsrl_jax.experiment import cli, compare, runner, xla_cache
 
 TINY = ["--env", "dubins1", "--shield", "nominal", "--seeds", "1", "--quiet", "--set",
         "episodes=2", "chunk_episodes=2", "warmup_steps=30", "buffer_capacity=500",
@@ -33,8 +37,6 @@ def finished(tmp_path_factory):
 
 
 def copy_run(src, dst):
-    import shutil
-
     shutil.copytree(src, dst)
     return dst
 
@@ -60,9 +62,6 @@ def test_a_signal_during_the_first_compile_exits_143_with_a_way_on(tmp_path):
     written; the tiny run's compile takes longer): exit 143, never a crash in
     the interpreter's teardown (-11), one line saying how to go on, and the
     folder it names resumes."""
-    import signal
-    import time
-
     out = tmp_path / "early"
     cmd = [sys.executable, "-m", "dsrl_jax", "train", "--out", str(out), *TINY]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -184,8 +183,6 @@ def test_bad_values_name_their_field(override, match, capsys):
 
 
 def test_every_omega_objective_name_has_its_function():
-    from dsrl_jax import dro
-
     assert tuple(dro.OBJECTIVES) == configs.OMEGA_OBJECTIVES
 
 
@@ -246,10 +243,6 @@ def test_a_second_cli_run_loads_its_compiled_chunk_from_the_cache(tmp_path):
     """The command line's persistent compilation cache ($DSRL_JAX_CACHE): the
     first run fills it, the second loads the same executables and so gives
     the same numbers."""
-    import os
-
-    from dsrl_jax.experiment import xla_cache
-
     cache = tmp_path / "xla"
     env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
     env[xla_cache.ENV_VAR] = str(cache)
@@ -265,8 +258,6 @@ def test_a_second_cli_run_loads_its_compiled_chunk_from_the_cache(tmp_path):
 
 
 def test_the_cache_is_off_or_left_to_jax_when_asked(tmp_path):
-    from dsrl_jax.experiment import xla_cache
-
     assert xla_cache.enable({}) is None  # opt-in
     assert xla_cache.enable({xla_cache.ENV_VAR: "off"}) is None
     theirs = str(tmp_path / "theirs")

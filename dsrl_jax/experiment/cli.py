@@ -197,7 +197,7 @@ def main(argv=None) -> int:
     except UsageError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    if argv is None and code in (130, 143):
+    if argv is None and code in interrupts.EXIT_CODES:
         # An interrupt can land while XLA is compiling; tearing the
         # interpreter down with that compile's objects half built segfaults
         # (exit -11 after the files were written). Everything is on disk, so

@@ -30,9 +30,12 @@ def interrupt_on_sigterm() -> None:
     signal.signal(signal.SIGTERM, _raise_terminated)
 
 
+EXIT_CODES = (130, 143)  # Ctrl-C, SIGTERM: the shells' 128 + signal number
+
+
 def exit_code(exc: KeyboardInterrupt) -> int:
-    """130 for Ctrl-C, 143 for SIGTERM (the shells' 128 + signal number)."""
-    return 143 if isinstance(exc, Terminated) else 130
+    """130 for Ctrl-C, 143 for SIGTERM."""
+    return EXIT_CODES[1] if isinstance(exc, Terminated) else EXIT_CODES[0]
 
 
 def interrupt_children() -> None:

@@ -238,27 +238,28 @@ def _restore_aside(run_dir: Path, aside: Path | None) -> None:
     os.replace(aside, run_dir)
 
 
-def _report_interrupt(run_dir: Path, aside: Path | None, log) -> None:
-    """One line saying what an interrupted run left and how to go on.
-
-    Reads the checkpoint without moving it (``recover_checkpoint`` does that
-    on ``--resume``): the newest complete save is the one a resume restores.
-    """
-    saved = []
+def _saved_episodes(run_dir: Path):
+    """Episodes of the newest complete checkpoint, read without moving it
+    (``recover_checkpoint`` restores it on ``--resume``); None if there is none."""
     for name in ("", ".tmp", ".old"):
         ckpt = run_dir / (CHECKPOINT + name)
         if _complete(ckpt):
             try:
-                saved.append(json.loads((ckpt / "meta.json").read_text())["episodes_done"])
+                return json.loads((ckpt / "meta.json").read_text())["episodes_done"]
             except (OSError, ValueError, KeyError, TypeError):
-                saved.append("?")
-            break
+                return "?"
+    return None
+
+
+def _report_interrupt(run_dir: Path, aside: Path | None, log) -> None:
+    """One line saying what an interrupted run left and how to go on."""
+    saved = _saved_episodes(run_dir)
     if aside is not None:
         log(f"interrupted before the first checkpoint; the replaced run is back in {run_dir}")
     elif not (run_dir / "run.json").exists():
         log(f"interrupted before training started; {run_dir} holds no run")
-    elif saved:
-        log(f"interrupted: checkpoint after episode {saved[0]} kept in {run_dir}; continue "
+    elif saved is not None:
+        log(f"interrupted: checkpoint after episode {saved} kept in {run_dir}; continue "
             f"with --resume {run_dir}")
     else:
         log(f"interrupted before the first checkpoint; --resume {run_dir} trains it from "
@@ -293,19 +294,14 @@ def run(config: Config, run_dir, seeds: int = 3, base_seed: int = 0, resume: boo
             lock = _FolderLock(run_dir)
         return _run(config, run_dir, seeds, base_seed, resume, progress, log, aside,
                     progress_fn)
-    except KeyboardInterrupt:
-        # Anywhere after the folder exists: set-up, the first compile, a chunk.
-        _report_interrupt(run_dir, aside, log)
-        _restore_aside(run_dir, aside)
-        raise
-    except RunError:
-        # Refused before anything was trained (e.g. a chunk too large for
-        # memory): a folder this call created holds nothing worth keeping.
-        if created and not recover_checkpoint(run_dir):
+    except BaseException as exc:
+        if isinstance(exc, KeyboardInterrupt):
+            # Anywhere after the folder exists: set-up, the first compile, a chunk.
+            _report_interrupt(run_dir, aside, log)
+        elif isinstance(exc, RunError) and created and not recover_checkpoint(run_dir):
+            # Refused before anything was trained (e.g. a chunk too large for
+            # memory): a folder this call created holds nothing worth keeping.
             shutil.rmtree(run_dir, ignore_errors=True)
-        _restore_aside(run_dir, aside)
-        raise
-    except BaseException:
         _restore_aside(run_dir, aside)
         raise
     finally:
@@ -420,20 +416,19 @@ def _check_memory(executable, config: Config) -> None:
     """Refuse a chunk whose compiled program needs more memory than the
     machine has (XLA's own count of its buffers), before it runs: the
     episode scans keep per-step arrays, so a long ``env.horizon`` grows them
-    without bound, and running out of memory mid-chunk loses the chunk."""
-    total = _physical_memory()
-    try:
-        stats = executable.memory_analysis()
-        need = (stats.temp_size_in_bytes + stats.argument_size_in_bytes
-                + stats.output_size_in_bytes - stats.alias_size_in_bytes)
-    except (AttributeError, NotImplementedError, RuntimeError):  # backend without the count
+    without bound, and running out of memory mid-chunk loses the chunk.
+    Without a count (jax returns None on backends that keep none) or a known
+    memory size there is nothing to compare, and the chunk runs."""
+    total, stats = _physical_memory(), executable.memory_analysis()
+    if total is None or stats is None:
         return
-    if total is not None and need > total:
+    need = (stats.temp_size_in_bytes + stats.argument_size_in_bytes
+            + stats.output_size_in_bytes - stats.alias_size_in_bytes)
+    if need > total:
         raise RunError(f"one chunk needs {need / 2**30:.1f} GiB (env.horizon "
                        f"{config.env_config.horizon}, buffer_capacity {config.buffer_capacity}, "
-                       f"chunk_episodes "
-                       f"{config.chunk_episodes}, all seeds); this machine has "
-                       f"{total / 2**30:.1f} GiB")
+                       f"chunk_episodes {config.chunk_episodes}, all seeds); this machine "
+                       f"has {total / 2**30:.1f} GiB")
 
 
 def _check_finite(metrics, first_episode: int) -> None:
