@@ -27,7 +27,7 @@ SCHEMA_VERSION = 2
 MAX_BUFFER_GIB = 8
 # The names of omega's ascent objectives; dro.OBJECTIVES implements each
 # (dro depends on this module, so the names live here).
-OMEGA_OBJECTIVES = ("return", "slack")
+OMEGA_OBJECTIVES = ("return", "slack", "critic")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,9 +49,10 @@ class Config:
         omega_steps: ascent steps at the end of each episode (dsrl only).
         omega_samples: prior samples w0 (from the buffer) per ascent step.
         omega_objective: what the ascent maximises, a key of
-            ``dro.OBJECTIVES``: ``return`` (the paper's eq. loss) or
-            ``slack`` (the shield's correction over replay states).
-        omega_states: replay states per ascent step of ``slack``.
+            ``dro.OBJECTIVES``: ``return`` (the paper's eq. loss),
+            ``slack`` (the shield's correction over replay states) or
+            ``critic`` (the critic's value of the shielded action there).
+        omega_states: replay states per ascent step of ``slack`` and ``critic``.
         omega_normalize: normalised-gradient ascent (see ``dro.ascent_step``).
         eval_episodes: deterministic evaluation rollouts per training episode
             (their success and violations are the run's reported figures).

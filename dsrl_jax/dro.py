@@ -13,7 +13,9 @@ An objective is a function ``(omega, context) -> loss`` of ``OBJECTIVES``,
 chosen by ``config.omega_objective``: ``return`` is the paper's eq. loss over
 differentiable rollouts (``return_loss``); ``slack`` is the shield's own value
 over replay states (``slack_loss``), which sees safety where the return does
-not. A new objective is a new function here, not an edit of the trainer.
+not; ``critic`` is the paper's Algorithm 1 read on replay transitions
+(``critic_loss``), the learned critic's value of the shielded action. A new
+objective is a new function here, not an edit of the trainer.
 """
 
 from __future__ import annotations
@@ -27,10 +29,11 @@ from dsrl_jax import ball, rollout
 from dsrl_jax import shield as shield_lib
 from dsrl_jax.ball import project_ball, sample_in_ball
 from dsrl_jax.buffer import buffer_sample
+from dsrl_jax.learner.networks import make_networks
 from dsrl_jax.policy import make_actor
 
-__all__ = ["OBJECTIVES", "WorstCase", "ascent_step", "make_worst_case", "project_ball",
-           "return_loss", "sample_in_ball", "slack_loss"]
+__all__ = ["OBJECTIVES", "WorstCase", "ascent_step", "critic_loss", "make_worst_case",
+           "project_ball", "return_loss", "sample_in_ball", "slack_loss"]
 
 
 def ascent_step(omega, grad, center, rho, lr, normalize: bool = True):
@@ -80,6 +83,27 @@ def slack_loss(env, actor, shield_params, omega, xs, obs):
     return jnp.mean(jax.vmap(one)(xs, obs))
 
 
+def critic_loss(env, actor, q_value, shield_params, omega, xs, obs):
+    """The critic's value of the shielded action: ``-mean_i Q(s_i, u_R(x_i; omega))``.
+
+    Paper Algorithm 1 evaluates its loss at transitions drawn from the replay
+    buffer; through a learned critic ``q_value(obs, u) -> scalar`` that needs
+    no rollout. For one active row ``a.u + b(omega) >= 0`` (box inactive) the
+    shield moves u to the row's plane, so the gradient is
+    ``(q . a / ||a||^2) grad_omega b`` with ``q = dQ/du``: omega tightens a row
+    only where the critic wants to cross it. Like the return, it measures
+    what the shield costs, not how close the plant comes to the barrier.
+    """
+    lo, hi = env.action_low, env.action_high
+
+    def one(x, o):
+        u = jnp.clip(actor(o), lo, hi)
+        u_r, _ = shield_lib.rectify(u, x, omega, env, shield_params)
+        return q_value(o, u_r)
+
+    return -jnp.mean(jax.vmap(one)(xs, obs))
+
+
 class Context(NamedTuple):
     """What an objective may read: the run's config and env, the learner's
     state, the replay buffer and a PRNG key."""
@@ -109,7 +133,23 @@ def _slack_objective(omega, ctx: Context):
     return slack_loss(ctx.env, actor, cfg.shield_params, omega, batch.x, batch.obs)
 
 
-OBJECTIVES = {"return": _return_objective, "slack": _slack_objective}
+def _critic_objective(omega, ctx: Context):
+    """``critic_loss`` at ``omega_states`` replay states under the current
+    actor, with the pessimistic (min over heads) value of the learner's critic."""
+    cfg = ctx.config
+    batch = buffer_sample(ctx.buffer, ctx.key, cfg.omega_states)
+    learner = ctx.learner
+    _, critic = make_networks(cfg.ddpg, learner.action_low, learner.action_high)
+
+    def q_value(obs, u):
+        return jnp.min(critic.apply(learner.critic_params, obs, u))
+
+    actor = make_actor(cfg, learner.actor_params)
+    return critic_loss(ctx.env, actor, q_value, cfg.shield_params, omega, batch.x, batch.obs)
+
+
+OBJECTIVES = {"return": _return_objective, "slack": _slack_objective,
+              "critic": _critic_objective}
 
 
 class WorstCase(NamedTuple):

@@ -35,8 +35,8 @@ def test_ascent_never_leaves_the_ball(w, g, rho, lr):
 def test_ascent_step_zero_gradient_stays_and_nan_gradient_is_not_hidden():
     c, w = jnp.zeros(3), jnp.array([0.1, -0.2, 0.0])
     np.testing.assert_array_equal(dro.ascent_step(w, jnp.zeros(3), c, 0.5, 0.05), w)
-    # A NaN must reach omega (the trainer then stops as diverged); the old
-    # normalisation turned it into a silent zero step.
+    # A NaN must reach omega (the trainer then stops as diverged), not become
+    # a silent zero step as it would under g / max(||g||, eps).
     bad = dro.ascent_step(w, jnp.array([1.0, jnp.nan, 0.0]), c, 0.5, 0.05)
     assert not np.all(np.isfinite(bad))
 

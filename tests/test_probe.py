@@ -125,3 +125,23 @@ def test_slack_leaves_an_optimistic_start_within_ten_ascent_steps(trained):
         for k in jax.random.split(jax.random.PRNGKey(seed), 10):
             omega, _ = update(omega, learner, buffer, k)
         assert float(omega[0]) >= float(center[0])
+
+
+def test_the_critic_objective_climbs_to_the_analytic_worst_case(trained):
+    """The critic objective read on the trained learner and buffer: a critic
+    that learned the probe values a push towards the goal beyond the wall
+    (dQ/du > 0 where the row binds), so by (q . a / ||a||^2) grad b its
+    gradient is positive at every binding replay state and the ascent climbs
+    from the optimistic c - rho to c + rho: 12 steps of 0.05 cover the ball's
+    diameter 0.6, the 16 given here leave room for steps with no binding
+    state in the sample."""
+    cfg, state, _ = trained["dsrl"]
+    cfg = cfg.override(omega_objective="critic", omega_steps=16)
+    env = cfg.make_env()
+    center = env.disturbance_mean
+    update = jax.jit(dro.make_worst_case(cfg, env).update)
+    for seed in range(SEEDS):
+        learner, buffer = jax.tree.map(lambda leaf, s=seed: leaf[s],
+                                       (state.learner, state.buffer))
+        omega, _ = update(center - cfg.rho, learner, buffer, jax.random.PRNGKey(seed))
+        np.testing.assert_allclose(np.asarray(omega), np.asarray(center + cfg.rho), atol=1e-6)

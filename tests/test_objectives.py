@@ -1,0 +1,132 @@
+"""The omega objectives of ``dro.OBJECTIVES`` against closed forms: the
+critic's value on the probe, and on the paper's systems the gradients that
+explain what each objective does with a row, ``(q . a / ||a||^2) grad b`` for
+``critic`` and the envelope ``-2 sum_j lam_j grad b_j`` for ``slack``."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dsrl_jax import configs, dro
+from dsrl_jax import shield as shield_lib
+
+ENVS = ["dubins1", "dubins2", "quad", "quad2"]
+
+
+def test_critic_loss_on_the_probe_is_its_closed_form():
+    """Q = g u with g > 0 (the critic wants to push into the wall). The row is
+    u <= kappa h - w_hat, so a full push is moved to min(1, kappa h - w_hat)
+    (never below the box's -1 here: h >= -0.0, |w_hat| <= rho = 0.3), and the
+    loss is -g mean_i min(1, kappa h_i - w_hat): nondecreasing in w_hat, with
+    slope g where the row binds, largest at c + rho like the return's."""
+    cfg = configs.get("probe").override(shield="dsrl", omega_objective="critic")
+    env = cfg.make_env()
+    xs = jnp.linspace(-0.5, 1.0, 6)[:, None]  # h from 1.5 (row idle) to 0 (binding)
+    obs = jax.vmap(env.observation)(xs)
+    g = 2.0
+    push = lambda obs: jnp.ones(1)  # noqa: E731 - the unshielded optimum: full push
+    q_value = lambda obs, u: g * u[0]  # noqa: E731
+    loss = jax.jit(jax.vmap(lambda om: dro.critic_loss(env, push, q_value, cfg.shield_params,
+                                                        om, xs, obs)))
+    omegas = jnp.linspace(-cfg.rho, cfg.rho, 13)[:, None]
+    values = np.asarray(loss(omegas))
+    h = env.config.wall - np.asarray(xs[:, 0], np.float64)
+    want = [-g * np.mean(np.minimum(1.0, cfg.kappa * h - w)) for w in np.asarray(omegas)[:, 0]]
+    # float32 rows and QP on O(1) numbers, times g: a few eps of g.
+    np.testing.assert_allclose(values, want, rtol=0, atol=32 * g * np.finfo(np.float32).eps)
+    assert np.all(np.diff(values) >= 0) and values[-1] > values[0]
+
+
+def _cases(name, n=512):
+    """States around the task (the start spread widened to the scene's scale),
+    proposals uniform in the box and an omega inside the ball, in float64."""
+    cfg = configs.get(name).override(shield="dsrl")
+    env = cfg.make_env()
+    k_x, k_dx, k_u, k_w = jax.random.split(jax.random.PRNGKey(7), 4)
+    x0 = jax.vmap(env.sample_initial_state)(jax.random.split(k_x, n)).astype(jnp.float64)
+    scale = jnp.maximum(jnp.abs(jnp.asarray(env.config.start, jnp.float64)), 1.0)
+    xs = x0 + scale * jax.random.uniform(k_dx, x0.shape, jnp.float64, -1.0, 1.0)
+    lo, hi = env.action_low.astype(jnp.float64), env.action_high.astype(jnp.float64)
+    us = jax.random.uniform(k_u, (n, env.action_size), jnp.float64, lo, hi)
+    omega = dro.sample_in_ball(k_w, env.disturbance_mean.astype(jnp.float64), cfg.rho,
+                               env.config.ambiguity_dims)
+    return cfg, env, xs, us, omega
+
+
+def _row_jacobians(env, cfg, x, omega):
+    """(A, b) of the shield's rows and their omega-Jacobians at one state."""
+    rows = lambda w: shield_lib.shield_rows(env, x, w, cfg.shield_params)  # noqa: E731
+    (A, b), (dA, db) = rows(omega), jax.jacobian(rows)(omega)
+    return A, b, dA, db
+
+
+@pytest.mark.parametrize("name", ["dubins1", "quad"])  # continuous rows: A free of omega
+def test_critic_gradient_is_q_dot_a_over_a_squared_times_grad_b(name):
+    """Where exactly one row binds and the box does not, the shield answers
+    u_R = u - (a.u + b) a / ||a||^2, so with A independent of omega (an
+    additive disturbance) d(-Q(u_R))/d omega = (q . a / ||a||^2) grad_omega b,
+    q = dQ/du at u_R: the critic objective tightens a row as far as the
+    critic wants to cross it. Checked in float64 against the QP's implicit
+    gradient, where both are exact up to rounding of O(1) numbers."""
+    with jax.enable_x64(True):
+        cfg, env, xs, us, omega = _cases(name)
+        target = jnp.full(env.action_size, 0.3, jnp.float64)
+
+        def q_value(obs, u):  # a smooth critic with its best action at `target`
+            return -jnp.sum((u - target) ** 2) + jnp.sum(jnp.sin(u))
+
+        def one(x, u):
+            def loss(w):
+                return dro.critic_loss(env, lambda o: u, q_value, cfg.shield_params, w,
+                                       x[None], env.observation(x)[None])
+
+            grad = jax.grad(loss)(omega)
+            u_r, info = shield_lib.rectify(u, x, omega, env, cfg.shield_params)
+            A, _, dA, db = _row_jacobians(env, cfg, x, omega)
+            j = jnp.argmax(info.active)
+            a = A[j]
+            q = jax.grad(q_value, argnums=1)(env.observation(x), u_r)
+            want = jnp.dot(q, a) / jnp.dot(a, a) * db[j]
+            lo, hi = env.action_low, env.action_high
+            inside = jnp.all((u_r > lo + 1e-6) & (u_r < hi - 1e-6))
+            single = (jnp.sum(info.active) == 1) & info.feasible & inside
+            return grad, want, single, jnp.max(jnp.abs(dA))
+
+        grads, wants, single, dA = jax.jit(jax.vmap(one))(xs, us)
+        assert float(jnp.max(dA)) == 0.0, "the formula needs rows whose A is free of omega"
+        assert int(jnp.sum(single)) >= 10, "too few one-row cases to check"
+        g, w = np.asarray(grads[single]), np.asarray(wants[single])
+        scale = 1.0 + np.abs(w).max()
+        np.testing.assert_allclose(g, w, rtol=0, atol=1e-9 * scale)
+
+
+@pytest.mark.parametrize("name", ENVS)
+def test_slack_gradient_is_the_envelope_minus_two_lambda_grad_b(name):
+    """The slack is the QP's optimal value ||u_R - u||^2 = 2 (1/2 ||u_R - u||^2);
+    the box is free of omega, so by the envelope theorem its gradient is
+    -2 sum_j lam_j grad_omega (a_j(omega) . u_R + b_j(omega)) for the QP's
+    multipliers lam (u_R = clip(u + A^T lam)), whatever the active set:
+    -2 sum_j lam_j grad b_j where A is free of omega (continuous rows), with
+    the sampled-data rows' omega-dependent A (dubins2, quad2) adding its
+    term. It tightens exactly the rows that bind. Checked in float64 at
+    every feasible case."""
+    with jax.enable_x64(True):
+        cfg, env, xs, us, omega = _cases(name)
+
+        def one(x, u):
+            def loss(w):
+                return dro.slack_loss(env, lambda o: u, cfg.shield_params, w, x[None],
+                                      env.observation(x)[None])
+
+            grad = jax.grad(loss)(omega)
+            u_r, info = shield_lib.rectify(u, x, omega, env, cfg.shield_params)
+            _, _, dA, db = _row_jacobians(env, cfg, x, omega)
+            d_row = jnp.einsum("kmw,m->kw", dA, u_r) + db  # grad of a_j . u_R + b_j
+            return grad, -2.0 * info.multipliers @ d_row, info.feasible, jnp.any(info.active)
+
+        grads, wants, feasible, active = jax.jit(jax.vmap(one))(xs, us)
+        assert int(jnp.sum(active & feasible)) >= 10, "too few binding cases to check"
+        g, w = np.asarray(grads[feasible]), np.asarray(wants[feasible])
+        scale = 1.0 + np.abs(w).max()
+        np.testing.assert_allclose(g, w, rtol=0, atol=1e-9 * scale)
