@@ -129,19 +129,32 @@ def _notes(results) -> str:
     return "; ".join(f"`{r['env']}`: {r['seeds']} seeds, ρ = {r['rho']:g}" for r in results)
 
 
+def training_safety(train: dict) -> str:
+    """Training episodes that crossed a barrier, of all training episodes (all seeds)."""
+    per_seed = train.get("whole_run", {}).get("train_violating_episodes")
+    if per_seed is None:
+        return "–"
+    return f"{sum(per_seed) / (train['episodes'] * train['seeds']):.1%}"
+
+
 def headline(results) -> str:
-    """The README's block: every env and shield mode under the adversarial shift."""
-    lines = ["| env | shield | violation rate | success rate |", "|---|---|---|---|"]
+    """The README's block: every env and shield mode under the adversarial shift,
+    and how safe each mode was while it trained."""
+    lines = ["| env | shield | violation rate | success rate | training episodes violating |",
+             "|---|---|---|---|---|"]
     for res in results:
         for mode, mres in res["modes"].items():
             ev = mres["eval"].get("adversarial")
             if ev is not None:
                 lines.append(f"| {res['env']} | {mode} | {_spread(ev, 'violation_rate')} | "
-                             f"{_spread(ev, 'success_rate')} |")
+                             f"{_spread(ev, 'success_rate')} | "
+                             f"{training_safety(mres.get('train', {}))} |")
     header = ("Under the adversarial shift (the prior's mean moved by ρ in the worst of ≥ 16 "
               "directions, per seed), mean ± std over seeds of the share of evaluation "
               "episodes that cross a barrier (violation rate) and that reach the goal "
-              f"(success rate). {_notes(results)}. All shifts, min h and returns: "
+              "(success rate); the last column is the share of training episodes (all seeds, "
+              "no shift, exploration noise on) with a step below the barrier. "
+              f"{_notes(results)}. All shifts, min h and returns: "
               "[docs/results.md](docs/results.md).")
     return header + "\n\n" + "\n".join(lines) + "\n"
 

@@ -32,28 +32,62 @@ def _finish(plt, fig, ax, title: str, out, legend_loc="best", grid=True, title_s
     return Path(out)
 
 
+def _seed_grid(rows, seeds, episodes, value) -> np.ndarray:
+    """(seeds, episodes) of ``value(row)``; NaN where an episode is missing."""
+    grid = np.full((len(seeds), len(episodes)), np.nan)
+    for r in rows:
+        grid[seeds.index(int(r["seed"])), episodes.index(int(r["episode"]))] = value(r)
+    return grid
+
+
+def _band(ax, episodes, grid, color, label, seeds):
+    """Mean over seeds as a line, min-max over seeds as a band."""
+    ax.plot(episodes, np.nanmean(grid, axis=0), color=color,
+            label=f"{label} (mean of {seeds} seeds)")
+    ax.fill_between(episodes, np.nanmin(grid, 0), np.nanmax(grid, 0), color=color, alpha=0.2,
+                    label=f"{label} (min-max over seeds)")
+
+
 def learning_curve(run_dir, out=None) -> Path:
-    """Mean and min-max spread over seeds of the evaluation and training returns."""
+    """Per episode, mean and min-max spread over seeds of: the evaluation and
+    training returns; the training steps below the barrier (safety while it
+    learns is a result too); and, where omega is learned, |omega - c|."""
     run_dir = Path(run_dir)
     rows = read_metrics(run_dir)
     seeds = sorted({int(r["seed"]) for r in rows})
     episodes = sorted({int(r["episode"]) for r in rows})
+    omega_dist = _seed_grid(rows, seeds, episodes, lambda r: r["omega_dist"])
+    learned = bool(np.nanmax(omega_dist) > 0)
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(6, 3.6), dpi=120)
+    panels = 3 if learned else 2
+    fig, axes = plt.subplots(panels, 1, figsize=(6, 2.2 + 1.8 * panels), dpi=120, sharex=True)
+    ax = axes[0]
     for col, label, color in (("eval_return", "deterministic policy", "C0"),
                               ("return", "exploring policy", "C1")):
-        grid = np.full((len(seeds), len(episodes)), np.nan)
-        for r in rows:
-            grid[int(r["seed"]), int(r["episode"])] = r[col]
-        mean = np.nanmean(grid, axis=0)
-        ax.plot(episodes, mean, color=color, label=f"{label} (mean of {len(seeds)} seeds)")
-        ax.fill_between(episodes, np.nanmin(grid, 0), np.nanmax(grid, 0), color=color,
-                        alpha=0.2, label=f"{label} (min-max over seeds)")
-    ax.set_xlabel("episode")
-    ax.set_ylabel("episode return (reward units)")
+        _band(ax, episodes, _seed_grid(rows, seeds, episodes, lambda r, c=col: r[c]), color,
+              label, len(seeds))
+    ax.set_ylabel("episode return")
+    ax.set_title(f"Learning curve: {run_dir.name}")
+    ax.legend(fontsize=7, loc="lower right")
+    ax.grid(alpha=0.3)
+    ax = axes[1]
+    _band(ax, episodes, _seed_grid(rows, seeds, episodes, lambda r: r["violations"]), "C3",
+          "training steps with h < 0", len(seeds))
+    ax.set_ylabel("violating steps")
+    ax.legend(fontsize=7, loc="upper right")
+    ax.grid(alpha=0.3)
+    if learned:
+        ax = axes[2]
+        _band(ax, episodes, omega_dist, "C2", "|omega - c| after the episode", len(seeds))
+        ax.set_ylabel("|omega - c|")
+        ax.legend(fontsize=7, loc="lower right")
+        ax.grid(alpha=0.3)
+    axes[-1].set_xlabel("episode")
+    fig.tight_layout()
     out = Path(out) if out else run_dir / "learning_curve.png"
-    return _finish(plt, fig, ax, f"Learning curve: {run_dir.name}", out, "lower right",
-                   title_size=None)
+    fig.savefig(out)
+    plt.close(fig)
+    return out
 
 
 def _draw_obstacles(ax, env):
