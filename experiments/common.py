@@ -15,7 +15,7 @@ COMMITTED = Path("docs/results")  # what the README cites; results/ is not commi
 # The paper's three systems and quad2, the double-integrator quad (beyond the paper).
 ENVS = ("dubins1", "dubins2", "quad", "quad2")
 SEEDS = 5
-JOBS = 2  # shield modes trained at once (dsrl_jax.compare.compare)
+JOBS = 2  # modes trained at once (dsrl_jax.compare.compare)
 
 
 def env_dir(env: str) -> Path:
@@ -39,9 +39,9 @@ def cached_comparison(env: str, seeds: int = SEEDS) -> dict | None:
     cached = json.loads(path.read_text())
     stored = cached.get("config")
     if stored is not None and compare.is_current(stored, configs.get(env)) and \
-            cached["seeds"] == seeds:
+            cached["seeds"] == seeds and set(cached["modes"]) == set(compare.MODES):
         return cached
-    print(f"{path} was made with another config or seed count: recomputing")
+    print(f"{path} was made with another config, seed count or set of modes: recomputing")
     return None
 
 

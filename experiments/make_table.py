@@ -167,7 +167,7 @@ def table(envs=ENVS, root: Path | None = None) -> str:
 def full(results) -> str:
     """docs/results.md's main block: the runs, the claim lines and the full table."""
     runs = ["| env | seeds | training episodes | ρ | evaluation episodes per seed and shift "
-            "| trained on | evaluated on | training time, 4 modes (min) |",
+            "| trained on | evaluated on | training time, all modes (min) |",
             "|---|---|---|---|---|---|---|---|"]
     lines = ["| env | shield | shift | violation rate | min h | success rate | return |",
              "|---|---|---|---|---|---|---|"]

@@ -128,8 +128,14 @@ def _compare(args) -> int:
     try:
         if args.jobs < 1:
             raise UsageError(f"--jobs must be >= 1, got {args.jobs}")
-        res = compare.compare(config, args.out, seeds=args.seeds, episodes_eval=args.eval_episodes,
-                              force=args.force, progress=not args.quiet, jobs=args.jobs)
+        modes = tuple(m for m in args.modes.split(",") if m)
+        unknown = [m for m in modes if m not in compare.MODES]
+        if unknown or not modes:
+            raise UsageError(f"unknown --modes {','.join(unknown) or repr(args.modes)}; "
+                             f"valid: {', '.join(compare.MODES)}")
+        res = compare.compare(config, args.out, seeds=args.seeds, modes=modes,
+                              episodes_eval=args.eval_episodes, force=args.force,
+                              progress=not args.quiet, jobs=args.jobs)
     except runner.RunError as exc:
         raise UsageError(str(exc)) from None
     except KeyboardInterrupt as exc:
@@ -167,18 +173,22 @@ def parser() -> argparse.ArgumentParser:
     e.add_argument("--shift", default="all", help="nominal, adversarial, random, beyond or all")
     e.add_argument("--episodes", type=int, default=32, help="episodes per seed (and direction)")
     e.set_defaults(func=_evaluate)
-    c = sub.add_parser("compare", help="train all shield modes and evaluate under all shifts")
+    c = sub.add_parser("compare", help="train every shield mode and evaluate under all shifts")
     c.add_argument("--env", default="dubins1",
                    help=f"one of {', '.join(envs.names())} (default dubins1)")
     c.add_argument("--seeds", type=int, default=5, help="seeds per shield mode (default 5)")
     c.add_argument("--episodes", type=int, default=None, help="training episodes")
     c.add_argument("--eval-episodes", type=int, default=32,
                    help="evaluation episodes per seed and shift direction (default 32)")
+    c.add_argument("--modes", default=",".join(compare.MODES),
+                   help="comma-separated shield modes, dsrl as dsrl-<omega objective> for "
+                        "the objectives after the paper's (default all: "
+                        f"{','.join(compare.MODES)})")
     c.add_argument("--out", required=True, help="folder of the comparison (one run per mode)")
     c.add_argument("--force", action="store_true", help="retrain modes that already finished")
     c.add_argument("--quiet", action="store_true", help="no progress bars")
     c.add_argument("--jobs", type=int, default=1,
-                   help="shield modes trained at once, in separate processes (2 suits 2 cores)")
+                   help="modes trained at once, in separate processes (2 suits 2 cores)")
     c.add_argument("--set", nargs="*", action="extend", default=[], metavar="FIELD=VALUE",
                    help="config overrides, as for train")
     c.set_defaults(func=_compare)

@@ -1,4 +1,10 @@
-"""Train every shield mode on the same seeds and evaluate all under every shift."""
+"""Train every mode on the same seeds and evaluate all under every shift.
+
+A comparison's mode (``MODES``) is one run folder and one table row: a shield
+mode of ``shield.MODES``, with ``dsrl`` split by the omega objective it learns
+by (``dsrl`` is the paper's ``return``; ``dsrl-slack`` and ``dsrl-critic``
+the others of ``configs.OMEGA_OBJECTIVES``).
+"""
 
 from __future__ import annotations
 
@@ -9,12 +15,28 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import NamedTuple
 
-from dsrl_jax import evaluate
-from dsrl_jax.configs import Config
+from dsrl_jax import evaluate, shield
+from dsrl_jax.configs import OMEGA_OBJECTIVES, Config
 from dsrl_jax.experiment import interrupts, runner
 from dsrl_jax.experiment.machine import describe
 from dsrl_jax.policy import load_policy
-from dsrl_jax.shield import MODES
+
+
+def _modes() -> dict[str, dict]:
+    """Mode name -> the config fields it sets. Shields that do not learn omega
+    keep the default objective, which they never read."""
+    out = {}
+    for mode in shield.MODES:
+        if mode != "dsrl":
+            out[mode] = {"shield": mode, "omega_objective": "return"}
+            continue
+        for objective in OMEGA_OBJECTIVES:
+            name = "dsrl" if objective == "return" else f"dsrl-{objective}"
+            out[name] = {"shield": "dsrl", "omega_objective": objective}
+    return out
+
+
+MODES = _modes()
 
 
 class PendingRun(NamedTuple):
@@ -40,23 +62,30 @@ def _train_mode(run: PendingRun, progress: bool) -> str:
     return str(run.run_dir)
 
 
-def pending_trainings(config: Config, out_dir, seeds: int = 5, modes=MODES,
+def mode_config(config: Config, mode: str) -> Config:
+    """``config`` as the comparison trains ``mode`` (a key of ``MODES``)."""
+    if mode not in MODES:
+        raise ValueError(f"unknown mode {mode!r}; valid: {', '.join(MODES)}")
+    return config.override(**MODES[mode])
+
+
+def pending_trainings(config: Config, out_dir, seeds: int = 5, modes=tuple(MODES),
                       force: bool = False, log=print) -> list[PendingRun]:
     """Every mode in ``out_dir`` that needs training (missing, unfinished or stale)."""
     out_dir = Path(out_dir)
     pending = []
     for mode in modes:
         run_dir = out_dir / mode
-        mode_config = config.override(shield=mode)
+        run_config = mode_config(config, mode)
         saved = run_dir / "config.json"
-        stale = saved.exists() and not (is_current(_read_json(saved), mode_config)
+        stale = saved.exists() and not (is_current(_read_json(saved), run_config)
                                         and _seeds_of(run_dir) == seeds)
         if stale:
             log(f"[{mode}] {run_dir} was trained with another config or seed count: retraining")
         if force or stale or not (run_dir / "summary.json").exists():
             resume = not (force or stale) and runner.recover_checkpoint(run_dir)
             log(f"[{mode}] training {seeds} seeds x {config.episodes} episodes -> {run_dir}")
-            pending.append(PendingRun(None if resume else mode_config, run_dir, seeds, resume,
+            pending.append(PendingRun(None if resume else run_config, run_dir, seeds, resume,
                                       force or stale))
     return pending
 
@@ -95,9 +124,11 @@ def train_all(pending: list[PendingRun], jobs: int = 1, progress: bool = True,
             raise
 
 
-def compare(config: Config, out_dir, seeds: int = 5, modes=MODES, episodes_eval: int = 32,
-            force: bool = False, progress: bool = True, log=print, jobs: int = 1) -> dict:
-    """One run folder per mode in ``out_dir``; writes comparison.json and .md.
+def compare(config: Config, out_dir, seeds: int = 5, modes=tuple(MODES),
+            episodes_eval: int = 32, force: bool = False, progress: bool = True, log=print,
+            jobs: int = 1) -> dict:
+    """One run folder per mode (keys of ``MODES``) in ``out_dir``; writes
+    comparison.json and .md.
 
     A mode whose folder already holds a finished run (summary.json) of the
     same config is not retrained unless ``force``, so an interrupted comparison
