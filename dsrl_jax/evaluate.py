@@ -10,6 +10,10 @@ moved by a shift:
   a Fibonacci sphere for three, random unit vectors beyond).
 - ``random``: moved by rho in a random direction, drawn per episode.
 - ``beyond``: the adversarial protocol at 2 rho (stress).
+- ``refined``: a stronger adversary at rho: the worst of 64 directions, then
+  projected gradient descent of the episodes' soft-min barrier value over
+  the shift on the sphere of radius rho, through the differentiable rollout
+  (``refine_shift``); the worse of the two by the ranking below.
 
 "Worst" ranks directions by violation rate, then by the lowest barrier value.
 """
@@ -27,7 +31,14 @@ import numpy as np
 from dsrl_jax import rollout
 from dsrl_jax.policy import load_policy, make_actor
 
-SHIFTS = ("nominal", "adversarial", "random", "beyond")
+SHIFTS = ("nominal", "adversarial", "random", "beyond", "refined")
+# The refined adversary: its grid of directions and its descent (the step is
+# in units of the shift size, about 14 degrees at first, shrinking so the
+# last steps resolve well below the 64-point grid's ~25 degree spacing).
+REFINE_DIRECTIONS, REFINE_STEPS, REFINE_STEP, REFINE_DECAY = 64, 24, 0.25, 0.88
+# Soft-min temperature in units of h: a smooth stand-in for min_t h_t whose
+# gradient still reaches the steps near the minimum.
+SOFTMIN_TEMPERATURE = 0.05
 
 
 def shift_directions(state_size: int, dims: tuple[int, ...], count: int = 16) -> jax.Array:
@@ -90,6 +101,66 @@ def _rollouts(policy, seed: int, shifts: jax.Array, keys: jax.Array):
     return _episode_fn(policy)(policy.seed_params(seed), policy.omega[seed], shifts, keys)
 
 
+def soft_min(h: jax.Array, temperature: float = SOFTMIN_TEMPERATURE) -> jax.Array:
+    """``-t log sum exp(-h / t)``: below min h by at most t log(size), smooth."""
+    return -temperature * jax.nn.logsumexp(-jnp.ravel(h) / temperature)
+
+
+def _refine_fn(policy):
+    """A jitted ``(actor_params, omega_hat, start, keys, mask) -> best shift``,
+    cached per policy: projected gradient descent of the mean over episodes of
+    ``soft_min`` of the barriers, over the shift on the sphere of ``|start|``."""
+    cache = policy.__dict__.setdefault("_eval_episode_fns", {})
+    if "refine" in cache:
+        return cache["refine"]
+    env = policy.env
+
+    def objective(shift, actor_params, omega_hat, keys):
+        def one(k):
+            s0 = env.reset(k)
+            traj = rollout.rollout(env, make_actor(policy.config, actor_params),
+                                   s0.pipeline_state, s0.info["disturbance"] + shift,
+                                   omega_hat, policy.shield_params)
+            return soft_min(traj.barriers)
+
+        return jnp.mean(jax.vmap(one)(keys))
+
+    def refine(actor_params, omega_hat, start, keys, mask):
+        size = jnp.linalg.norm(start)
+
+        def body(carry, step_size):
+            shift, best, best_value = carry
+            value, grad = jax.value_and_grad(objective)(shift, actor_params, omega_hat, keys)
+            better = value < best_value
+            best = jnp.where(better, shift, best)
+            best_value = jnp.where(better, value, best_value)
+            grad = jnp.where(mask & jnp.isfinite(grad), grad, 0.0)
+            norm = jnp.linalg.norm(grad)
+            moved = shift - step_size * size * grad / jnp.where(norm > 0, norm, 1.0)
+            length = jnp.linalg.norm(moved)
+            shift = jnp.where(length > 0, size * moved / jnp.where(length > 0, length, 1.0),
+                              shift)
+            return (shift, best, best_value), value
+
+        steps = REFINE_STEP * REFINE_DECAY ** jnp.arange(REFINE_STEPS, dtype=start.dtype)
+        (last, best, best_value), _ = jax.lax.scan(
+            body, (start, start, jnp.asarray(jnp.inf, start.dtype)), steps)
+        last_value = objective(last, actor_params, omega_hat, keys)
+        return jnp.where(last_value < best_value, last, best)
+
+    cache["refine"] = fn = jax.jit(refine)
+    return fn
+
+
+def refine_shift(policy, seed: int, start: jax.Array, keys: jax.Array) -> jax.Array:
+    """The refined adversary's shift for one seed, from ``start`` (n,): the
+    lowest mean soft-min barrier over the episodes of ``keys`` that the
+    descent visited, of norm ``|start|`` and within the env's ``shift_dims``."""
+    env = policy.env
+    mask = jnp.zeros(env.state_size, bool).at[jnp.asarray(env.config.shift_dims)].set(True)
+    return _refine_fn(policy)(policy.seed_params(seed), policy.omega[seed], start, keys, mask)
+
+
 def _summary(m) -> dict:
     return {"violation_rate": float(np.mean(m["violation"])), "min_h": float(np.min(m["min_h"])),
             "success_rate": float(np.mean(m["success"])),
@@ -120,7 +191,8 @@ def evaluate(policy, shift: str, episodes: int = 32, key=None, directions: int =
     key = jax.random.PRNGKey(1234) if key is None else key
     rho = env.config.shift_size
     if size is None:
-        size = {"nominal": 0.0, "adversarial": rho, "random": rho, "beyond": 2 * rho}[shift]
+        size = {"nominal": 0.0, "adversarial": rho, "random": rho, "beyond": 2 * rho,
+                "refined": rho}[shift]
     elif not size >= 0:
         raise ValueError(f"shift size must be >= 0, got {size}")
     n, dims = env.state_size, env.config.shift_dims
@@ -137,7 +209,8 @@ def evaluate(policy, shift: str, episodes: int = 32, key=None, directions: int =
             m = jax.device_get(_rollouts(policy, seed, size * vecs, keys))
             entry = {"seed": seed, **_summary(m)}
         else:
-            dirs = shift_directions(n, dims, max(directions, 16))
+            count = max(directions, REFINE_DIRECTIONS if shift == "refined" else 16)
+            dirs = shift_directions(n, dims, count)
             vecs = jnp.repeat(size * dirs, episodes, axis=0)
             # The same initial states and prior draws for every direction, so
             # directions are compared on common random numbers.
@@ -148,7 +221,20 @@ def evaluate(policy, shift: str, episodes: int = 32, key=None, directions: int =
                     for i in range(dirs.shape[0])]
             worst = max(range(dirs.shape[0]), key=lambda i: rank[i])
             m = {k: v[worst] for k, v in m.items()}
-            entry = {"seed": seed, "direction": np.asarray(dirs[worst]).tolist(), **_summary(m)}
+            direction = np.asarray(dirs[worst])
+            entry = {"seed": seed, "direction": direction.tolist()}
+            if shift == "refined" and size > 0:
+                episode_keys = keys[:episodes]
+                vec = refine_shift(policy, seed, size * dirs[worst], episode_keys)
+                r = jax.device_get(_rollouts(policy, seed, jnp.tile(vec, (episodes, 1)),
+                                             episode_keys))
+                refined_rank = (float(np.mean(r["violation"])), -float(np.min(r["min_h"])))
+                entry["grid_direction"] = direction.tolist()
+                entry["grid"] = _summary(m)
+                if refined_rank > rank[worst]:
+                    m = {k: np.asarray(v) for k, v in r.items()}
+                    entry["direction"] = (np.asarray(vec) / size).tolist()
+            entry.update(_summary(m))
         per_seed.append(entry)
         pooled.append(m)
     pooled_m = {k: np.concatenate([np.ravel(p[k]) for p in pooled]) for k in pooled[0]}

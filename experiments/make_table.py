@@ -125,8 +125,23 @@ def comparisons(envs=ENVS, root: Path | None = None) -> list[dict]:
     return [res for res in (_load(env, root) for env in envs) if res is not None]
 
 
+# The headline's adversary: the refined one (worst of 64 directions, then
+# gradient descent of the barrier) where a comparison was evaluated with it.
+HEADLINE_SHIFTS = ("refined", "adversarial")
+ADVERSARY = {"refined": "refined adversary", "adversarial": "worst of 16 directions"}
+
+
+def headline_shift(res) -> str | None:
+    """The strongest adversary every mode of a comparison was evaluated under."""
+    for shift in HEADLINE_SHIFTS:
+        if all(shift in m["eval"] for m in res["modes"].values()):
+            return shift
+    return None
+
+
 def _notes(results) -> str:
-    return "; ".join(f"`{r['env']}`: {r['seeds']} seeds, ρ = {r['rho']:g}" for r in results)
+    return "; ".join(f"`{r['env']}`: {r['seeds']} seeds, ρ = {r['rho']:g}, "
+                     f"{ADVERSARY.get(headline_shift(r), 'no adversary')}" for r in results)
 
 
 def training_safety(train: dict) -> str:
@@ -143,14 +158,17 @@ def headline(results) -> str:
     lines = ["| env | shield | violation rate | success rate | training episodes violating |",
              "|---|---|---|---|---|"]
     for res in results:
+        shift = headline_shift(res)
         for mode, mres in res["modes"].items():
-            ev = mres["eval"].get("adversarial")
+            ev = mres["eval"].get(shift)
             if ev is not None:
                 lines.append(f"| {res['env']} | {mode} | {_spread(ev, 'violation_rate')} | "
                              f"{_spread(ev, 'success_rate')} | "
                              f"{training_safety(mres.get('train', {}))} |")
-    header = ("Under the adversarial shift (the prior's mean moved by ρ in the worst of ≥ 16 "
-              "directions, per seed), mean ± std over seeds of the share of evaluation "
+    header = ("Under an adversarial shift (the prior's mean moved by ρ in the worst, per "
+              "seed, of 16 directions, or for the refined adversary of 64 directions "
+              "refined by gradient descent of the barrier through the rollout), mean ± std "
+              "over seeds of the share of evaluation "
               "episodes that cross a barrier (violation rate) and that reach the goal "
               "(success rate); the last column is the share of training episodes (all seeds, "
               "no shift, exploration noise on) with a step below the barrier. "

@@ -47,10 +47,10 @@ def test_evaluate_writes_json_for_every_shift(trained_run):
         assert saved["shift"] == shift and len(saved["per_seed"]) == 2
         rho = saved["rho"]
         assert saved["size"] == {"nominal": 0.0, "adversarial": rho, "random": rho,
-                                 "beyond": 2 * rho}[shift]
+                                 "beyond": 2 * rho, "refined": rho}[shift]
         for key in ("violation_rate", "min_h", "success_rate", "mean_return"):
             assert key in res["pooled"] and key in res["across_seeds"]
-        if shift in ("adversarial", "beyond"):
+        if shift in ("adversarial", "beyond", "refined"):
             d = np.asarray(res["per_seed"][0]["direction"])
             np.testing.assert_allclose(np.linalg.norm(d), 1.0, rtol=1e-5)
 
@@ -95,10 +95,10 @@ def test_episode_fn_replays_the_evaluation_episodes_with_other_metrics(trained_r
 
 
 def test_evaluate_bad_input(trained_run, tmp_path, capsys):
-    with pytest.raises(ValueError, match="valid: nominal, adversarial, random, beyond"):
+    with pytest.raises(ValueError, match="valid: nominal, adversarial, random, beyond, refined"):
         evaluate.evaluate(load_policy(trained_run), "sideways")
     assert cli.main(["evaluate", "--run", str(trained_run), "--shift", "sideways"]) == 2
-    assert "valid: nominal, adversarial, random, beyond" in capsys.readouterr().err
+    assert "valid: nominal, adversarial, random, beyond, refined" in capsys.readouterr().err
     empty = tmp_path / "empty"
     empty.mkdir()
     assert cli.main(["evaluate", "--run", str(empty), "--shift", "nominal"]) == 2

@@ -170,7 +170,7 @@ def parser() -> argparse.ArgumentParser:
         t.set_defaults(func=_train, default_seeds=default_seeds)
     e = sub.add_parser("evaluate", help="evaluate a run folder under a distribution shift")
     e.add_argument("--run", required=True, help="run folder")
-    e.add_argument("--shift", default="all", help="nominal, adversarial, random, beyond or all")
+    e.add_argument("--shift", default="all", help=f"{', '.join(evaluate.SHIFTS)} or all")
     e.add_argument("--episodes", type=int, default=32, help="episodes per seed (and direction)")
     e.set_defaults(func=_evaluate)
     c = sub.add_parser("compare", help="train every shield mode and evaluate under all shifts")
