@@ -65,6 +65,14 @@ class QuadConfig(EnvConfig):
             ``dsrl_jax.rows.sampled``), so the zero-order-hold plant
             keeps ``h >= 0`` and not only its continuous-time model. False
             gives the paper's continuous-time row.
+        cone_nappes: 2 is the paper's barrier ``r^T M_gs r``, a double cone:
+            below the apex its mirrored lower nappe has ``h >= 0`` again, so
+            a drone that slips past the apex falls unbraked and counts as
+            safe. 1 keeps the upper nappe only,
+            ``h = z_r |z_r| - cot^2(delta) ||r_xy||^2`` (r relative to the
+            apex): the same sign above the apex, negative everywhere below
+            it, continuously differentiable, still one row (first-order
+            ``quad`` only).
     """
 
     cone_half_angle: float = math.pi / 4
@@ -74,6 +82,7 @@ class QuadConfig(EnvConfig):
     distance_weight: float = 0.1
     distance_power: float = 2.0
     discrete_time_margin: bool = True
+    cone_nappes: int = 2
     start: tuple[float, ...] = (5.0, 0.0, 6.0)
     start_spread: tuple[float, ...] = (0.2, 0.2, 0.2)
     goal_tolerance: float = 0.3
@@ -97,6 +106,8 @@ class QuadConfig(EnvConfig):
             raise ValueError(f"distance_power must be > 0, got {self.distance_power}")
         if self.action_low[2] <= 0:
             raise ValueError("the vertical thrust bound action_low[2] must be > 0")
+        if isinstance(self.cone_nappes, bool) or self.cone_nappes not in (1, 2):
+            raise ValueError(f"cone_nappes must be 1 or 2, got {self.cone_nappes!r}")
         if not self.cone_apex_depth >= 0:
             raise ValueError(f"cone_apex_depth must be >= 0, got {self.cone_apex_depth}")
         # The start box must lie inside the cone: its lowest, widest corner.
@@ -123,6 +134,9 @@ class _QuadBase(ControlAffineEnv):
     def barriers(self, x: jax.Array) -> jax.Array:
         r = x[:3] - jnp.asarray(self.config.apex, x.dtype)
         m_gs = glide_slope_matrix(self.config.cone_half_angle).astype(x.dtype)
+        if self.config.cone_nappes == 1:
+            # z|z| for z^2: the upper nappe's h, and h < 0 below the apex.
+            return (r[2] * jnp.abs(r[2]) + m_gs[0, 0] * (r[0] ** 2 + r[1] ** 2))[None]
         return (r @ m_gs @ r)[None]
 
     @property
@@ -191,6 +205,10 @@ class Quad2Config(QuadConfig):
 
     def __post_init__(self):
         super().__post_init__()
+        if self.cone_nappes != 2:
+            # Its sampled-data HOCBF rows (rows.sampled) are derived for r^T M r.
+            raise ValueError("quad2 supports only cone_nappes = 2 (the sampled-data rows "
+                             "are written for the double cone)")
         if not self.lateral_lookahead >= 0:
             raise ValueError(f"lateral_lookahead must be >= 0, got {self.lateral_lookahead}")
 

@@ -107,13 +107,26 @@ def _quad_margin(env, x, omega, rho, kappa):
     ``2 r^T M d + k1 h >= dt cot^2(delta) max ||d_xy||^2`` therefore gives
     ``h(r+) >= (1 - k1 dt) h``. The maximum over the box is per component,
     ``max(|lo_i + w_i|, |hi_i + w_i|) + rho``.
+
+    With one nappe (``cone_nappes = 1``) the vertical part is ``f(z) = z|z|``
+    (z above the apex) for ``z^2``. ``f`` is convex for z >= 0, so its
+    second-order term is >= 0 while the step stays above the apex, and
+    ``f'`` is 2-Lipschitz, so the term is >= -dt^2 d_z^2 always. The step can
+    reach below the apex only from ``z < dt R_z``, ``R_z`` the reach of d_z;
+    there the margin adds ``dt R_z^2``.
     """
-    del x, kappa
+    del kappa
     c = env.config
-    lo = jnp.asarray(c.action_low[:2], omega.dtype) + omega[:2]
-    hi = jnp.asarray(c.action_high[:2], omega.dtype) + omega[:2]
+    lo = jnp.asarray(c.action_low, omega.dtype) - jnp.asarray([0.0, 0.0, c.gravity],
+                                                              omega.dtype) + omega
+    hi = jnp.asarray(c.action_high, omega.dtype) - jnp.asarray([0.0, 0.0, c.gravity],
+                                                               omega.dtype) + omega
     reach = jnp.maximum(jnp.abs(lo), jnp.abs(hi)) + rho
-    return (c.dt * _cot2(env) * jnp.sum(reach**2))[None]
+    out = c.dt * _cot2(env) * jnp.sum(reach[:2] ** 2)
+    if c.cone_nappes == 1:
+        z = x[2] - jnp.asarray(c.apex[2], x.dtype)
+        out = out + jnp.where(z < c.dt * reach[2], c.dt * reach[2] ** 2, 0.0)
+    return out[None]
 
 
 # ----- quad2: the HOCBF of the sampled double integrator ----------------------
