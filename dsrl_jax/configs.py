@@ -19,9 +19,23 @@ from dsrl_jax.learner import DDPGConfig
 from dsrl_jax.shield import MODES, ShieldParams
 from dsrl_jax.validate import check_fields
 
-# The layout of a saved config.json. A stored config of another version is
-# refused (its run was made by other code), never silently reinterpreted.
-SCHEMA_VERSION = 2
+# The layout of a saved config.json. A stored config of an older version is
+# migrated step by step where ``MIGRATIONS`` says what the newer fields meant
+# under the older code; any other version is refused (its run was made by
+# other code), never silently reinterpreted.
+SCHEMA_VERSION = 3
+
+
+def _from_schema_2(data: dict) -> dict:
+    """Schema 3 added the quadcopters' ``cone_nappes``; before, every quad
+    barrier was the paper's double cone (2)."""
+    if data.get("env") in ("quad", "quad2") and isinstance(data.get("env_config"), dict):
+        data["env_config"] = {**data["env_config"], "cone_nappes": 2}
+    return data
+
+
+# version -> the function that turns a stored dict of that version into the next.
+MIGRATIONS = {2: _from_schema_2}
 # A replay buffer larger than this per seed is refused before compiling, with
 # its size in the message, rather than failing in the allocator.
 MAX_BUFFER_GIB = 8
@@ -137,6 +151,8 @@ class Config:
         """The config a ``to_dict`` wrote; another schema version is refused."""
         data = dict(data)
         version = data.pop("schema", None)
+        while version in MIGRATIONS and version != SCHEMA_VERSION:
+            data, version = MIGRATIONS[version](data), version + 1
         if version != SCHEMA_VERSION:
             raise ValueError(f"config schema {version!r} is not this version's "
                              f"({SCHEMA_VERSION}); its run was made by other code, retrain it")

@@ -152,7 +152,8 @@ def test_a_stored_config_matches_only_its_own_schema_and_fields():
     assert compare.saved_form(d1) == d1
     assert compare.is_current(d1, configs.get("dubins1"))
     assert not compare.is_current(d1, configs.get("dubins1").override(episodes=7))
-    assert compare.saved_form({**d1, "schema": configs.SCHEMA_VERSION - 1}) is None
+    oldest = min(configs.MIGRATIONS)  # no migration reaches it from the version before
+    assert compare.saved_form({**d1, "schema": oldest - 1}) is None
     assert compare.saved_form({k: v for k, v in d1.items() if k != "schema"}) is None
     no_gamma = {**d1, "ddpg": {k: v for k, v in d1["ddpg"].items() if k != "gamma"}}
     assert compare.saved_form(no_gamma) is None

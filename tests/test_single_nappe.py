@@ -38,6 +38,22 @@ def test_one_nappe_is_the_cone_above_the_apex_and_unsafe_below_it():
     assert abs(float(grad(1e-4))) <= 2e-4 and abs(float(grad(-1e-4))) <= 2e-4
 
 
+def test_a_schema_2_quad_config_loads_as_the_double_cone_it_was_trained_with():
+    """Schema 2 predates cone_nappes, when every quad barrier was the double
+    cone: it migrates to cone_nappes = 2 and matches today's default, so
+    stored runs keep loading and cached comparisons stay current."""
+    from dsrl_jax import configs
+    from dsrl_jax.experiment import compare
+
+    for name in ("quad", "quad2"):
+        now = compare.same_form(configs.get(name))
+        old = {**now, "schema": 2,
+               "env_config": {k: v for k, v in now["env_config"].items() if k != "cone_nappes"}}
+        assert compare.saved_form(old) == now
+    d1 = compare.same_form(configs.get("dubins1"))
+    assert compare.saved_form({**d1, "schema": 2}) == d1
+
+
 def test_quad2_refuses_one_nappe():
     with pytest.raises(ValueError, match="cone_nappes"):
         envs.make("quad2", cone_nappes=1)
