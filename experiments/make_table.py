@@ -3,8 +3,9 @@
     python -m experiments.make_table            # write results/table.md and both documents
     python -m experiments.make_table --check    # exit 1 if either document is stale
 
-Both read ``results/<env>/comparison.json`` where ``results/`` holds any, and the
-committed copies ``docs/results/<env>.json`` otherwise (a fresh clone).
+Both read ``results/<env>/comparison.json`` for each env that ``results/`` holds,
+and the committed copy ``docs/results/<env>.json`` for the others (all of them
+in a fresh clone).
 
 The README holds one block, the headline table (every env and shield mode under
 the adversarial shift). docs/results.md holds the runs and their machines, each
@@ -116,12 +117,16 @@ def hosts(res) -> tuple[str, str]:
 
 
 def _load(env: str, root: Path | None) -> dict | None:
-    path = env_dir(env) / "comparison.json" if root is None else root / f"{env}.json"
+    """``root/<env>.json``; for ``root`` None ``results/<env>/comparison.json``,
+    or the committed copy for an env that ``results/`` does not hold."""
+    path = root / f"{env}.json" if root is not None else env_dir(env) / "comparison.json"
+    if root is None and not path.exists():
+        path = COMMITTED / f"{env}.json"
     return json.loads(path.read_text()) if path.exists() else None
 
 
 def comparisons(envs=ENVS, root: Path | None = None) -> list[dict]:
-    """The comparisons in ``results/<env>/comparison.json`` (or ``root/<env>.json``)."""
+    """Every env's comparison (see ``_load``)."""
     return [res for res in (_load(env, root) for env in envs) if res is not None]
 
 
