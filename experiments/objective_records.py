@@ -27,18 +27,30 @@ def _cell(path: Path) -> str:
     return f"{pooled['violation_rate']:.1%} / {pooled['success_rate']:.0%}"
 
 
+def _foc(path: Path) -> str:
+    """The largest angle over seeds between the objective's gradient at the
+    learned omega and omega - c (experiments/diagnose_objective.py)."""
+    if not path.exists():
+        return "–"
+    return f"{max(r['foc_angle_deg'] for r in json.loads(path.read_text())['seeds']):.1f}°"
+
+
 def table(folder: Path = FOLDER) -> str:
     lines = ["| record | training episodes violating | " + " | ".join(
-        f"{s}: violations / success" for s in SHIFTS) + " | trained on |",
-             "|---" * (len(SHIFTS) + 3) + "|"]
+        f"{s}: violations / success" for s in SHIFTS)
+        + " | first-order condition, worst seed | trained on |",
+             "|---" * (len(SHIFTS) + 4) + "|"]
     for record in sorted(p for p in folder.iterdir() if (p / "summary.json").exists()):
         summary = json.loads((record / "summary.json").read_text())
         violating = sum(summary["whole_run"]["train_violating_episodes"])
         share = violating / (summary["episodes"] * summary["seeds"])
         cells = [_cell(record / f"eval-{s}.json") for s in SHIFTS]
         lines.append(f"| {record.name} | {share:.1%} | " + " | ".join(cells)
-                     + f" | {summary['machine']} |")
-    return ("Pooled over the seeds' evaluation episodes (32 per seed and shift).\n\n"
+                     + f" | {_foc(record / 'diagnose_objective.json')} | {summary['machine']} |")
+    return ("Pooled over the seeds' evaluation episodes (32 per seed and shift). The "
+            "first-order condition is the largest angle over seeds between the objective's "
+            "gradient at the learned omega and omega - c (0 at a maximiser on the ball's "
+            "boundary; `experiments/diagnose_objective.py`).\n\n"
             + "\n".join(lines) + "\n")
 
 
