@@ -80,9 +80,10 @@ def _vs(d) -> str:
 
 
 def claims(res) -> str:
-    """The paper's claim, checked on one comparison, one line."""
-    v = {m: _rate(res, m, "adversarial") for m in SHIELDED}
-    s = {m: _rate(res, m, "adversarial", "success_rate") for m in ("dsrl", "robust")}
+    """The paper's claim, checked on one comparison under its headline adversary, one line."""
+    shift = headline_shift(res) or "adversarial"
+    v = {m: _rate(res, m, shift) for m in SHIELDED}
+    s = {m: _rate(res, m, shift, "success_rate") for m in ("dsrl", "robust")}
     n = {m: _rate(res, m, "nominal") for m in SHIELDED}
     if None in v.values() or None in s.values() or None in n.values():
         return (f"- `{res['env']}`: incomplete comparison (needs nominal, dsrl and robust "
@@ -93,7 +94,7 @@ def claims(res) -> str:
         return "met" if ok else "**not met**"
 
     return (
-        f"- `{res['env']}` under the adversarial shift: dsrl violates in {v['dsrl']:.0%} with "
+        f"- `{res['env']}` under the {ADVERSARY[shift]}: dsrl violates in {v['dsrl']:.0%} with "
         f"{s['dsrl']:.0%} success (target ≤ {DSRL_MAX_VIOLATION:.0%} and "
         f"≥ {DSRL_MIN_SUCCESS:.0%}: "
         f"{mark(v['dsrl'] <= DSRL_MAX_VIOLATION and s['dsrl'] >= DSRL_MIN_SUCCESS)}); "
