@@ -248,14 +248,22 @@ def evaluate(policy, shift: str, episodes: int = 32, key=None, directions: int =
             "across_seeds": across}
 
 
-def evaluate_run(run_dir, shift: str, episodes: int = 32, policy=None) -> dict:
+def evaluate_run(run_dir, shift: str, episodes: int = 32, policy=None,
+                 shield: str | None = None) -> dict:
     """Evaluate a run folder and write ``run_dir/eval-<shift>.json``.
 
     Pass the run's already loaded ``policy`` to reuse its compiled rollout
-    across shifts (a fresh load compiles again).
+    across shifts (a fresh load compiles again). ``shield`` puts the run's
+    actors behind another shield mode (``LoadedPolicy.with_shield``) and
+    writes ``eval-<shift>-<shield>-shield.json`` instead.
     """
-    result = evaluate(load_policy(run_dir) if policy is None else policy, shift, episodes)
-    path = Path(run_dir) / f"eval-{shift}.json"
+    policy = load_policy(run_dir) if policy is None else policy
+    name = f"eval-{shift}.json"
+    if shield is not None and shield != policy.shield:
+        policy = policy.with_shield(shield)
+        name = f"eval-{shift}-{shield}-shield.json"
+    result = evaluate(policy, shift, episodes)
+    path = Path(run_dir) / name
     path.write_text(json.dumps(result, indent=2))
     return result
 

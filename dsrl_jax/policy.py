@@ -113,6 +113,22 @@ class LoadedPolicy:
         omega = self.omega[self.seed_index(seed)] if omega_hat is None else omega_hat
         return make_policy(self.config, self.seed_params(seed), omega)
 
+    def with_shield(self, mode: str, omega=None) -> LoadedPolicy:
+        """The same actors behind another shield: ``mode`` with ``omega`` per
+        seed (seeds, n), by default the run's own omega when ``mode`` is the
+        run's shield and the prior's mean otherwise (what the nominal and
+        robust shields are built around)."""
+        config = self.config.override(shield=mode)
+        if omega is None:
+            centre = config.make_env().disturbance_mean
+            omega = self.omega if mode == self.shield else jnp.tile(centre[None],
+                                                                   (self.num_seeds, 1))
+        omega = jnp.asarray(omega)
+        if omega.shape != self.omega.shape:
+            raise ValueError(f"omega must have shape {self.omega.shape} (seeds, n), "
+                             f"got {omega.shape}")
+        return LoadedPolicy(config, self.actor_params, omega)
+
     def seed_index(self, seed: int) -> int:
         self.seed_params(seed)  # validates
         return seed

@@ -26,17 +26,12 @@ from experiments.common import ENVS, env_dir, write_result
 
 
 def with_shield(policy: LoadedPolicy, mode: str, omega=None) -> LoadedPolicy:
-    """``policy``'s actors behind another shield: ``mode`` with ``omega`` per
-    seed (seeds, n), or the prior's mean for every seed when omega is None."""
-    config = policy.config.override(shield=mode)
+    """``policy``'s actors behind another shield (``LoadedPolicy.with_shield``);
+    without ``omega``, the prior's mean for every seed."""
     if omega is None:
-        centre = config.make_env().disturbance_mean
+        centre = policy.env.disturbance_mean
         omega = jnp.tile(centre[None], (policy.num_seeds, 1))
-    omega = jnp.asarray(omega)
-    if omega.shape != policy.omega.shape:
-        raise ValueError(f"omega must have shape {policy.omega.shape} (seeds, n), "
-                         f"got {omega.shape}")
-    return LoadedPolicy(config, policy.actor_params, omega)
+    return policy.with_shield(mode, omega)
 
 
 def pairs(runs: dict[str, LoadedPolicy]) -> list[tuple[str, str, LoadedPolicy]]:

@@ -1,6 +1,8 @@
 """The shield-swap ablation (experiments/shield_swap.py): a policy's actors
 behind another shield, exactly."""
 
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -68,3 +70,20 @@ def test_a_missing_comparison_is_one_line_and_exit_2(tmp_path, monkeypatch, caps
     assert shield_swap.main(["--env", "quad"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "make compare ENV=quad" in err
+
+
+def test_evaluate_puts_a_run_behind_another_shield_from_the_command_line(tmp_path, capsys):
+    from dsrl_jax.experiment import cli, runner
+
+    run_dir = tmp_path / "nominal"
+    runner.run(configs.get("probe").override(shield="nominal", episodes=2), run_dir, seeds=1,
+               progress=False, log=lambda *_: None)
+    args = ["evaluate", "--run", str(run_dir), "--shift", "nominal", "--episodes", "2"]
+    assert cli.main([*args, "--shield", "robust"]) == 0
+    saved = json.loads((run_dir / "eval-nominal-robust-shield.json").read_text())
+    assert saved["shield"] == "robust"
+    assert not (run_dir / "eval-nominal.json").exists()  # the run's own stays untouched
+    capsys.readouterr()
+    assert cli.main([*args, "--shield", "sideways"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "unknown shield" in err

@@ -111,13 +111,16 @@ def _evaluate(args) -> int:
         raise UsageError(f"unknown shift {args.shift!r}; valid: {', '.join(evaluate.SHIFTS)}, all")
     if args.episodes < 1:
         raise UsageError(f"--episodes must be >= 1, got {args.episodes}")
+    if args.shield is not None and args.shield not in MODES:
+        raise UsageError(f"unknown shield {args.shield!r}; valid: {', '.join(MODES)}")
     for shift in shifts:
         try:
-            res = evaluate.evaluate_run(args.run, shift, args.episodes)
+            res = evaluate.evaluate_run(args.run, shift, args.episodes, shield=args.shield)
         except (runner.RunError, PolicyFileError, FileNotFoundError) as exc:
             raise UsageError(str(exc).splitlines()[0]) from None
         a = res["across_seeds"]
-        print(f"{args.run} {shift}: violation rate {a['violation_rate']['mean']:.3f} "
+        behind = f" behind the {args.shield} shield" if args.shield else ""
+        print(f"{args.run} {shift}{behind}: violation rate {a['violation_rate']['mean']:.3f} "
               f"success {a['success_rate']['mean']:.2f} min h {res['pooled']['min_h']:.3f} "
               f"return {a['mean_return']['mean']:.1f}")
     return 0
@@ -172,6 +175,9 @@ def parser() -> argparse.ArgumentParser:
     e.add_argument("--run", required=True, help="run folder")
     e.add_argument("--shift", default="all", help=f"{', '.join(evaluate.SHIFTS)} or all")
     e.add_argument("--episodes", type=int, default=32, help="episodes per seed (and direction)")
+    e.add_argument("--shield", default=None,
+                   help=f"evaluate the run's policy behind another shield: one of "
+                        f"{', '.join(MODES)} (default: the run's own)")
     e.set_defaults(func=_evaluate)
     c = sub.add_parser("compare", help="train every shield mode and evaluate under all shifts")
     c.add_argument("--env", default="dubins1",
