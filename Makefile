@@ -18,7 +18,7 @@ install:
 	.venv/bin/pip install -e ".[dev,bench]"
 
 test:
-	$(PY) -m pytest -q -m "not slow" -n 2 --dist loadscope
+	$(PY) -m pytest -q -m "not slow" -n 2 --dist loadscope --no-loadscope-reorder
 
 test-slow:
 	$(PY) -m pytest -q -m slow -n 2

@@ -31,3 +31,16 @@ def tiny_config(shield="nominal", episodes=4, **kw):
 def tiny():
     """``tiny_config`` as a fixture: ``tiny(shield=..., episodes=..., **overrides)``."""
     return tiny_config
+
+
+# Modules in the order the two workers take them up (the Makefile runs
+# loadscope without its reordering by test count): the longest first, so that
+# no worker is still in a long module when the other has run out. Unnamed
+# modules follow in file order.
+LONGEST_FIRST = ("test_training_slow.py", "test_train.py", "test_qp.py", "test_brax.py",
+                 "test_probe.py", "test_cbf.py", "test_evaluate.py", "test_run_folders.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: keeps file order

@@ -61,10 +61,10 @@ def test_rows_have_a_finite_omega_jacobian_at_a_zero_disturbance(name):
     xs = jnp.asarray(np.stack([_random_state(env, rng) for _ in range(16)]), jnp.float32)
     zero = jnp.zeros(env.state_size)
     kappa = env.config.kappa
-    jac = jax.vmap(jax.jacrev(lambda w, x: rows.constraint_rows(env, x, w, kappa)[1]),
-                   in_axes=(None, 0))(zero, xs)
-    fwd = jax.vmap(jax.jacfwd(lambda w, x: rows.constraint_rows(env, x, w, kappa)[1]),
-                   in_axes=(None, 0))(zero, xs)
+    jac = jax.jit(jax.vmap(jax.jacrev(lambda w, x: rows.constraint_rows(env, x, w, kappa)[1]),
+                           in_axes=(None, 0)))(zero, xs)
+    fwd = jax.jit(jax.vmap(jax.jacfwd(lambda w, x: rows.constraint_rows(env, x, w, kappa)[1]),
+                           in_axes=(None, 0)))(zero, xs)
     assert np.all(np.isfinite(jac)) and np.all(np.isfinite(fwd))
     np.testing.assert_allclose(jac, fwd, rtol=1e-5, atol=1e-5)
 
@@ -74,11 +74,13 @@ def test_rows_match_hand_derivation(name):
     env = envs.make(name)
     rng = np.random.default_rng(0)
     k1, k2 = 0.7, 1.9
+    cases = [(_random_state(env, rng), rng.normal(scale=0.3, size=env.state_size))
+             for _ in range(20)]
+    xs, ws = (np.stack(c) for c in zip(*cases, strict=True))
     with jax.enable_x64(True):
-        for _ in range(20):
-            x, w = _random_state(env, rng), rng.normal(scale=0.3, size=env.state_size)
-            A, b = rows.constraint_rows(env, jnp.asarray(x), jnp.asarray(w), (k1, k2),
-                                       discretisation=False)
+        As, bs = jax.jit(jax.vmap(lambda x, w: rows.constraint_rows(
+            env, x, w, (k1, k2), discretisation=False)))(jnp.asarray(xs), jnp.asarray(ws))
+        for x, w, A, b in zip(xs, ws, np.asarray(As), np.asarray(bs), strict=True):
             a_ref, b_ref = hand_rows(name, env, x, w, k1, k2)
             np.testing.assert_allclose(A[0], a_ref, rtol=1e-12, atol=1e-12)
             np.testing.assert_allclose(b[0], b_ref, rtol=1e-12, atol=1e-12)
@@ -108,9 +110,8 @@ def test_row_derivatives_match_finite_differences(name):
     kappa = (0.8, 1.3)
     with jax.enable_x64(True):
         x, w = _random_state(env, rng), rng.normal(scale=0.3, size=env.state_size)
-        rows_b = lambda x_, w_: rows.constraint_rows(env, jnp.asarray(x_), jnp.asarray(w_),
-                                                     kappa)[1]
-        rows_a = lambda x_: rows.constraint_rows(env, jnp.asarray(x_), jnp.asarray(w), kappa)[0]
+        rows_b = jax.jit(lambda x_, w_: rows.constraint_rows(env, x_, w_, kappa)[1])
+        rows_a = jax.jit(lambda x_: rows.constraint_rows(env, x_, jnp.asarray(w), kappa)[0])
         db_dw = jax.jacfwd(rows_b, argnums=1)(x, w)
         db_dx = jax.jacrev(rows_b, argnums=0)(x, w)
         dA_dx = jax.jacfwd(rows_a)(x)
@@ -216,7 +217,7 @@ def test_quad_rows_give_discrete_time_safety_only_with_the_margin(margin):
             slack = env.barriers(x_next)[0] - (1 - kappa * env.dt) * env.barriers(x)[0]
             return A[0] @ u + b[0], slack
 
-        row, slack = jax.vmap(check)(jnp.asarray(xs), jnp.asarray(us), jnp.asarray(ws))
+        row, slack = jax.jit(jax.vmap(check))(jnp.asarray(xs), jnp.asarray(us), jnp.asarray(ws))
         held = np.asarray(row) >= 0
         assert held.sum() > 1000
         worst = float(np.asarray(slack)[held].min())
@@ -241,7 +242,7 @@ def _step_gains(env, xs, us, ws, kappa):
         return (A @ u + b, psi, h_next - (1 - k1 * env.dt) * h,
                 psi_next - (1 - k2 * env.dt) * psi)
 
-    return tuple(map(np.asarray, jax.vmap(check)(xs, us, ws)))
+    return tuple(map(np.asarray, jax.jit(jax.vmap(check))(xs, us, ws)))
 
 
 def _assert_robust_rows_hold(env, xs, us, centres, true_ws, kappa, radius):
@@ -256,7 +257,8 @@ def _assert_robust_rows_hold(env, xs, us, centres, true_ws, kappa, radius):
         h_gain = env.barriers(x_next)[0] - (1 - env.dt) * env.barriers(x)[0]
         return A[0] @ u + b[0], psi, h_gain, psi_next - (1 - env.dt) * psi
 
-    row, psi, h_gain, psi_gain = map(np.asarray, jax.vmap(check)(xs, us, centres, true_ws))
+    gains = jax.jit(jax.vmap(check))(xs, us, centres, true_ws)
+    row, psi, h_gain, psi_gain = map(np.asarray, gains)
     held, inside = row >= 0, psi >= 0
     assert held.sum() > 500 and inside.sum() > 500
     assert psi_gain[held].min() >= -1e-9
@@ -267,7 +269,7 @@ def _assert_float32_rows_match_float64(env, xs, ws):
     """The hand-expanded rows lose nothing to cancellation in float32. b may
     cancel against A u (quad2's gravity enters both), so the row's own float32
     scale is |b| + |A| |u|; the rows stay within a few eps of it."""
-    row_fn = jax.vmap(lambda x, w: rows.constraint_rows(env, x, w, (1.0, 1.0)))
+    row_fn = jax.jit(jax.vmap(lambda x, w: rows.constraint_rows(env, x, w, (1.0, 1.0))))
     A32, b32 = row_fn(xs.astype(jnp.float32), ws.astype(jnp.float32))
     with jax.enable_x64(True):
         A64, b64 = row_fn(jnp.asarray(np.asarray(xs), jnp.float64),
@@ -336,7 +338,8 @@ def test_quad2_robust_rows_hold_for_every_force_in_the_ball():
         d = rng.normal(size=(3000, 3))
         d *= rng.uniform(0, 1, size=(3000, 1)) ** (1 / 3) / np.linalg.norm(d, axis=1,
                                                                           keepdims=True)
-        A0 = jax.vmap(lambda x, c: rows.robust_rows(env, x, c, k, radius)[0][0])(xs, centres)
+        A0 = jax.jit(jax.vmap(lambda x, c: rows.robust_rows(env, x, c, k, radius)[0][0]))(
+            xs, centres)
         worst = -np.asarray(A0) / np.linalg.norm(np.asarray(A0), axis=1, keepdims=True)
         d[1500:] = worst[1500:]
         lo, hi = np.asarray(env.config.action_low), np.asarray(env.config.action_high)
@@ -420,8 +423,8 @@ def test_dubins2_robust_rows_hold_for_every_force_in_the_ball():
         d *= rng.uniform(0, 1, size=(4000, 1)) ** (1 / 3) / np.linalg.norm(d, axis=1,
                                                                           keepdims=True)
         # The row's worst force is -radius along its w_v coefficient (b is affine in w_v).
-        grad_b = jax.vmap(jax.grad(
-            lambda w, x: rows.unmargined_rows(env, x, w, k)[1][0]))(centres, xs)
+        grad_b = jax.jit(jax.vmap(jax.grad(
+            lambda w, x: rows.unmargined_rows(env, x, w, k)[1][0])))(centres, xs)
         worst = -np.asarray(grad_b)[:, 3:]
         worst /= np.maximum(np.linalg.norm(worst, axis=1, keepdims=True), 1e-12)
         d[2000:] = worst[2000:]

@@ -25,8 +25,11 @@ def test_shift_directions_are_unit_and_span_the_dims(dims, count):
 
 @pytest.fixture(scope="module")
 def trained_run(tiny, tmp_path_factory):
+    """A dsrl run. What is tested here reads its files, whichever objective
+    learned its omega: ``slack``, the cheaper one to compile."""
     run_dir = tmp_path_factory.mktemp("runs") / "dsrl"
-    runner.run(tiny(shield="dsrl", episodes=4), run_dir, seeds=2, progress=False)
+    runner.run(tiny(shield="dsrl", episodes=4, omega_objective="slack"), run_dir, seeds=2,
+               progress=False)
     return run_dir
 
 
@@ -187,7 +190,10 @@ def test_landscape_diagnosis_scans_the_loss_and_evaluates_both_omegas(trained_ru
     for row, entry in zip(res["seeds"], own["per_seed"], strict=True):
         center = jnp.asarray(pol.env.disturbance_mean, jnp.float32)
         cands = center + pol.config.rho * evaluate.shift_directions(3, (0, 1, 2), 64)
-        values = dl.loss_on_the_sphere(pol, row["seed"], cands)
+        # The learned omega first, then the candidates, as diagnose scans them.
+        learned, values = np.split(dl.loss_on_the_sphere(
+            pol, row["seed"], jnp.concatenate([pol.omega[row["seed"]][None], cands])), [1])
+        assert row["learned_loss"] == pytest.approx(float(learned[0]), rel=1e-6)
         assert row["best_loss"] == pytest.approx(float(values.max()), rel=1e-6)
         assert row["candidates_above_learned"] == int(np.sum(values > row["learned_loss"]))
         assert row["adversarial_with_learned"]["violation_rate"] == entry["violation_rate"]

@@ -72,9 +72,25 @@ def kkt_residuals(u_ref, A, b, lo, hi, u, lam, slack, comp_scale=1.0):
     )
 
 
+# Instances per compiled batch: every batch size below runs in chunks of this
+# size, so each (k, m, dtype) compiles one batched solve that all tests share.
+CHUNK = 500
+
+
 @functools.cache
-def batched_solve():
+def _chunk_solve():
     return jax.jit(jax.vmap(qp.solve))
+
+
+def batched_solve(*data):
+    """``vmap(qp.solve)`` over the leading axis, as numpy, in chunks of CHUNK
+    (the last one filled with copies of the first instance, then dropped)."""
+    data = [np.asarray(x) for x in data]
+    n = len(data[0])
+    pad = -n % CHUNK
+    data = [np.concatenate([x, np.repeat(x[:1], pad, axis=0)]) for x in data]
+    parts = [_chunk_solve()(*(x[i:i + CHUNK] for x in data)) for i in range(0, n + pad, CHUNK)]
+    return jax.tree.map(lambda *p: np.concatenate(p)[:n], *parts)
 
 
 @pytest.mark.parametrize("k,m", GROUPS)
@@ -82,7 +98,7 @@ def test_exact_against_clarabel_and_kkt_float64(k, m):
     rng = np.random.default_rng(100 * k + m)
     data = make_instances(rng, N_PER_GROUP, k, m)
     with jax.enable_x64(True):
-        u, info = batched_solve()(*data)
+        u, info = batched_solve(*data)
         u, lam, slack = np.asarray(u), np.asarray(info.multipliers), np.asarray(info.slack)
         feas = np.asarray(info.feasible)
     assert np.isfinite(u).all() and np.isfinite(lam).all()
@@ -124,8 +140,8 @@ def test_float32_matches_float64(k, m):
     # below float32 resolution, so those are generated well conditioned.
     data = [x.astype(np.float32) for x in make_instances(rng, 2000, k, m, degenerate=False)]
     with jax.enable_x64(True):
-        u64 = np.asarray(batched_solve()(*(x.astype(np.float64) for x in data))[0])
-    u32, info = batched_solve()(*data)
+        u64 = np.asarray(batched_solve(*(x.astype(np.float64) for x in data))[0])
+    u32, info = batched_solve(*data)
     assert u32.dtype == jnp.float32
     err = np.abs(np.asarray(u32) - u64).max(axis=1)
     feas = np.asarray(info.feasible)
@@ -134,7 +150,7 @@ def test_float32_matches_float64(k, m):
     # instances (cond(A_RF A_RF^T) <= 100) must meet 1e-5; every instance must
     # lie within the float32 perturbation bound below.
     with jax.enable_x64(True):
-        _, info64 = batched_solve()(*(x.astype(np.float64) for x in data))
+        _, info64 = batched_solve(*(x.astype(np.float64) for x in data))
     lam = np.asarray(info64.multipliers)
     conds = np.ones(len(err))
     for i in range(len(err)):
@@ -167,10 +183,10 @@ def test_float32_infeasible_matches_float64(k, m, seed, degenerate, n):
     data = [x.astype(np.float32) for x in make_instances(rng, n, k, m, degenerate=degenerate)]
     d64 = [x.astype(np.float64) for x in data]
     with jax.enable_x64(True):
-        u64, info64 = batched_solve()(*d64)
+        u64, info64 = batched_solve(*d64)
         u64, infeas = np.asarray(u64), ~np.asarray(info64.feasible)
         s64 = np.asarray(info64.slack)
-    u32, info32 = batched_solve()(*data)
+    u32, info32 = batched_solve(*data)
     u32 = np.asarray(u32).astype(np.float64)
     assert infeas.sum() >= 100 and np.isfinite(u32).all()
     assert np.array_equal(~np.asarray(info32.feasible), infeas)
@@ -202,21 +218,10 @@ def test_zero_box_with_large_offsets_float32():
     z = np.zeros((400, 2), np.float32)
     for scale in (10.0, 1e3):
         b = (rng.normal(size=(400, 3)) * scale).astype(np.float32)
-        u, info = batched_solve()(z, A, b, z, z)
+        u, info = batched_solve(z, A, b, z, z)
         assert np.isfinite(np.asarray(info.slack)).all() and np.all(np.asarray(u) == 0)
         np.testing.assert_array_equal(np.asarray(info.feasible), ~(b < 0).any(axis=1))
         np.testing.assert_allclose(info.slack, np.maximum(0, -b), rtol=1e-5, atol=1e-5 * scale)
-
-
-@jax.jit
-def _pattern_jit(u_ref, A, b, lo, hi):
-    _, info = qp.solve(u_ref, A, b, lo, hi)
-    w = u_ref + A.T @ info.multipliers
-    return jnp.concatenate([info.multipliers > 0, w <= lo, w >= hi])
-
-
-def _pattern(*args):
-    return np.asarray(_pattern_jit(*args))
 
 
 @jax.jit
@@ -241,49 +246,67 @@ def test_gradients_match_finite_differences(seed, k):
     args = [x[0] for x in make_instances(rng, 1, k, 3)]
     args[3], args[4] = -np.ones(3), np.ones(3)
     w_u, w_l = rng.normal(size=3), rng.normal(size=k)
+    h = 1e-6
+    # One batch: the base point, then each entry of each argument moved by +h, -h.
+    entries = [(i, idx) for i in range(5) for idx in np.ndindex(args[i].shape)]
+    batch = [np.repeat(a[None], 1 + 2 * len(entries), axis=0) for a in args]
+    for j, (i, idx) in enumerate(entries):
+        batch[i][1 + 2 * j][idx] += h
+        batch[i][2 + 2 * j][idx] -= h
     with jax.enable_x64(True):
-        def f(*a):
-            return _linear_functional(w_u, w_l, *a)
-
-        if not bool(jax.jit(qp.solve)(*args)[1].feasible):
+        u, info = batched_solve(*batch)
+        if not info.feasible[0]:
             return
-        grads = _functional_grad(w_u, w_l, *args)
-        h = 1e-6
-        base = _pattern(*args)
-        for i in range(5):
-            for idx in np.ndindex(args[i].shape):
-                plus = [a.copy() for a in args]
-                minus = [a.copy() for a in args]
-                plus[i][idx] += h
-                minus[i][idx] -= h
-                if not (np.array_equal(_pattern(*plus), base)
-                        and np.array_equal(_pattern(*minus), base)):
-                    continue  # the active set changes inside the FD step
-                fd = (float(f(*plus)) - float(f(*minus))) / (2 * h)
-                assert abs(fd - float(grads[i][idx])) <= 1e-5 * (1 + abs(fd)), (i, idx)
+        grads = [np.asarray(g) for g in _functional_grad(w_u, w_l, *args)]
+    lam = info.multipliers
+    f = u @ w_u + lam @ w_l
+    w = batch[0] + np.einsum("nkm,nk->nm", batch[1], lam)
+    pattern = np.concatenate([lam > 0, w <= batch[3], w >= batch[4]], axis=1)
+    for j, (i, idx) in enumerate(entries):
+        plus, minus = 1 + 2 * j, 2 + 2 * j
+        if not (np.array_equal(pattern[plus], pattern[0])
+                and np.array_equal(pattern[minus], pattern[0])):
+            continue  # the active set changes inside the FD step
+        fd = (f[plus] - f[minus]) / (2 * h)
+        assert abs(fd - grads[i][idx]) <= 1e-5 * (1 + abs(fd)), (i, idx)
+
+
+def _composition_data(k):
+    rng = np.random.default_rng(k)
+    data = [x.astype(np.float32) for x in make_instances(rng, 8, max(k, 1), 3, False)]
+    data[1], data[2] = data[1][:, :k], data[2][:, :k]
+    return data
+
+
+def _composition_loss(*a):
+    return jnp.sum(qp.solve(*a)[0] ** 2)
+
+
+@functools.cache
+def _unbatched_grad(k):
+    """The plain (un-transformed) gradient at instance 0: every transform's reference."""
+    data = _composition_data(k)
+    return jax.grad(_composition_loss, argnums=(0, 1, 2, 3, 4))(*(x[0] for x in data))
 
 
 @pytest.mark.parametrize("transform", [jax.jit, lambda f: f], ids=["jit", "plain"])
 @pytest.mark.parametrize("k", [0, 1, 3])
 def test_jit_vmap_grad_compositions(transform, k):
-    rng = np.random.default_rng(k)
-    data = [x.astype(np.float32) for x in make_instances(rng, 8, max(k, 1), 3, False)]
-    data[1], data[2] = data[1][:, :k], data[2][:, :k]
-
-    def loss(*a):
-        return jnp.sum(qp.solve(*a)[0] ** 2)
-
+    data = _composition_data(k)
     single = transform(qp.solve)
     u_loop = np.stack([np.asarray(single(*(x[i] for x in data))[0]) for i in range(8)])
     u_vmap = transform(jax.vmap(qp.solve))(*data)[0]
     np.testing.assert_allclose(u_vmap, u_loop, atol=1e-5)
-    g = transform(jax.vmap(jax.grad(loss, argnums=(0, 1, 2, 3, 4))))(*data)
-    g0 = jax.grad(loss, argnums=(0, 1, 2, 3, 4))(*(x[0] for x in data))
-    for a, c in zip(g, g0, strict=True):
+    g = transform(jax.vmap(jax.grad(_composition_loss, argnums=(0, 1, 2, 3, 4))))(*data)
+    for a, c in zip(g, _unbatched_grad(k), strict=True):
         np.testing.assert_allclose(a[0], c, rtol=1e-3, atol=1e-4)  # float32
         assert np.isfinite(a).all()
-    # Forward and reverse mode agree (the JVP rule is transposed for VJP).
-    one = [x[0] for x in data]
+
+
+@pytest.mark.parametrize("k", [0, 1, 3])
+def test_forward_and_reverse_mode_agree(k):
+    """The JVP rule is transposed for VJP: jacfwd and jacrev give one Jacobian."""
+    one = [x[0] for x in _composition_data(k)]
     jf = jax.jacfwd(lambda u: qp.solve(u, *one[1:])[0])(one[0])
     jr = jax.jacrev(lambda u: qp.solve(u, *one[1:])[0])(one[0])
     np.testing.assert_allclose(jf, jr, rtol=1e-4, atol=1e-5)

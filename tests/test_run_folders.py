@@ -16,10 +16,12 @@ import pytest
 from dsrl_jax import configs, dro
 from dsrl_jax.experiment import cli, compare, runner, xla_cache
 
-TINY = ["--env", "dubins1", "--shield", "nominal", "--seeds", "1", "--quiet", "--set",
-        "episodes=2", "chunk_episodes=2", "warmup_steps=30", "buffer_capacity=500",
-        "env.horizon=20", "ddpg.batch_size=16", "ddpg.actor_hidden=(16,)",
-        "ddpg.critic_hidden=(16,)"]
+# A run folder's life cycle does not depend on the env: the probe's one-
+# dimensional plant is the quickest to compile.
+TINY_SET = ["episodes=2", "chunk_episodes=2", "warmup_steps=30", "buffer_capacity=500",
+            "env.horizon=20", "ddpg.batch_size=16", "ddpg.actor_hidden=(16,)",
+            "ddpg.critic_hidden=(16,)"]
+TINY = ["--env", "probe", "--shield", "nominal", "--seeds", "1", "--quiet", "--set", *TINY_SET]
 
 
 def one_line_exit_2(argv, capsys, match):
@@ -41,9 +43,10 @@ def copy_run(src, dst):
     return dst
 
 
-def test_two_trainings_on_one_folder_one_is_refused(tmp_path):
+def test_two_trainings_on_one_folder_one_is_refused(finished, tmp_path):
     """Started together on one --out: the folder lock lets exactly one train;
-    the other exits 2 (in use, or the folder exists once the first is done)."""
+    the other exits 2 (in use, or the folder exists once the first is done).
+    (``finished`` trains first, so both load its compiled chunk from the cache.)"""
     out = tmp_path / "race"
     cmd = [sys.executable, "-m", "dsrl_jax", "train", "--out", str(out), *TINY]
     procs = [subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -64,7 +67,10 @@ def test_a_signal_during_the_first_compile_exits_143_with_a_way_on(tmp_path):
     folder it names resumes."""
     out = tmp_path / "early"
     cmd = [sys.executable, "-m", "dsrl_jax", "train", "--out", str(out), *TINY]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # A cache of its own: the chunk is compiled, never loaded from another test's run.
+    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(tmp_path / "xla"))
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=env)
     deadline = time.monotonic() + 300
     while not (out / "run.json").exists() and time.monotonic() < deadline:
         time.sleep(0.05)
@@ -195,8 +201,8 @@ def test_booleans_from_set_are_booleans(text, value):
         configs.get("dubins1").override(omega_normalize="false")
 
 
-def test_compare_retrains_a_cached_run_with_another_seed_count(tiny, tmp_path):
-    cfg = tiny(episodes=2)
+def test_compare_retrains_a_cached_run_with_another_seed_count(tmp_path):
+    cfg = cli.build_config("probe", "nominal", None, TINY_SET)
     kw = dict(modes=("nominal",), episodes_eval=1, progress=False, log=lambda _: None)
     compare.compare(cfg, tmp_path, seeds=1, **kw)
     res = compare.compare(cfg, tmp_path, seeds=2, **kw)
@@ -225,7 +231,7 @@ def test_a_policy_refuses_a_seed_it_does_not_have(finished):
     policy = load_policy(finished)
     for bad in (-1, 1, 1.0, True):
         with pytest.raises(ValueError, match="seed"):
-            policy.act_x(np.zeros(3, np.float32), seed=bad)
+            policy.act_x(np.zeros(policy.env.state_size, np.float32), seed=bad)
 
 
 def test_a_chunk_larger_than_memory_is_refused_before_it_runs(tmp_path, capsys, monkeypatch):

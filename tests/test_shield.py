@@ -63,9 +63,9 @@ def test_shield_gradient_wrt_omega_matches_finite_differences():
         x = jnp.asarray(_near_barrier_state("dubins1", env), jnp.float64)
         u = jnp.asarray(env.action_high, jnp.float64)
         p = ShieldParams(mode="dsrl", kappa=1.0)
-        f = lambda w: jnp.sum(rectify(u, x, w, env, p)[0] * jnp.array([1.0, 2.0, 3.0]))
+        f = jax.jit(lambda w: jnp.sum(rectify(u, x, w, env, p)[0] * jnp.array([1.0, 2.0, 3.0])))
         w = jnp.array([0.1, -0.05, 0.0])
-        g = jax.grad(f)(w)
+        g = jax.jit(jax.grad(f))(w)
         eps = 1e-6
         fd = [(f(w.at[i].add(eps)) - f(w.at[i].add(-eps))) / (2 * eps) for i in range(3)]
         np.testing.assert_allclose(g, fd, rtol=1e-6, atol=1e-9)

@@ -19,13 +19,20 @@ from dsrl_jax import shield as shield_lib
 from dsrl_jax.experiment import cli, records, runner
 
 
+# The ambiguity set's mask acts on the ascent's gradient whatever the objective:
+# the omega tests here use ``slack`` (the cheaper one to compile; the probe's
+# tests train ``return``).
 def test_learned_omega_stays_in_the_ambiguity_dims(tiny):
-    cfg = tiny("dsrl", **{"env.ambiguity_dims": (1,), "env.shift_dims": (1,), "omega_steps": 2})
+    cfg = tiny("dsrl", omega_steps=2, omega_objective="slack",
+               # heading at the disc from near it, so the shield acts and the ascent moves
+               **{"env.ambiguity_dims": (1,), "env.shift_dims": (1,),
+                  "env.start": (0.8, 0.8, 0.785)})
     _, metrics = jax.jit(jax.vmap(train.make_train(cfg)))(runner.seed_keys(0, 2))
     omega = np.asarray(metrics["omega"])  # (seeds, episodes, 3); the prior mean is 0
     assert np.all(omega[..., [0, 2]] == 0.0)
     assert np.all(np.abs(omega[..., 1]) <= cfg.rho + 1e-6)
-    assert np.all(np.abs(omega[..., 1]) > 0)  # it did move, along w_y
+    assert np.all(np.abs(omega[..., 1]) > 0)
+    assert np.any(np.diff(omega[..., 1], axis=1) != 0)  # the ascent moved it, along w_y
 
 
 def test_omega_ascent_moves_when_the_ball_leaves_the_forces_out():
@@ -33,7 +40,7 @@ def test_omega_ascent_moves_when_the_ball_leaves_the_forces_out():
     omega stay at the prior mean 0, where the rows' gradient must be finite."""
     cfg = configs.get("dubins2").override(
         shield="dsrl", episodes=4, chunk_episodes=2, warmup_steps=30, buffer_capacity=500,
-        omega_steps=2, **{"env.horizon": 20, "env.ambiguity_dims": (0, 1),
+        omega_steps=2, omega_objective="slack", **{"env.horizon": 20, "env.ambiguity_dims": (0, 1),
                           # heading into the disc, so the shield acts and omega matters
                           "env.start": (0.6, 0.6, 0.0, 0.4, 0.4, 0.0), "env.rho": 0.2,
                           "env.start_spread": (0.0,) * 6,
@@ -64,7 +71,7 @@ def test_same_key_same_numbers_bitwise(sweep_result):
 def test_seeds_differ_in_weights_and_exploration(sweep_result):
     cfg, _, keys, (state, metrics) = sweep_result
     fns = train.make_train_fns(cfg)
-    init = jax.vmap(fns.init)(keys)
+    init = jax.jit(jax.vmap(fns.init))(keys)
     kernels = [k for k in jax.tree.leaves(init.learner.actor_params) if k.ndim == 3]
     assert kernels and all(not np.allclose(k[0], k[1]) for k in kernels)
     assert not np.allclose(metrics["return"][0], metrics["return"][1])
@@ -85,14 +92,15 @@ def test_no_retracing_between_chunks(tiny):
     fns = train.make_train_fns(cfg)
     traces = []
 
-    def chunk(state, first):
+    # Jitted as the runner jits its chunks, so the two share one executable.
+    def run_chunk(state, first, num_episodes):
         traces.append(1)
-        return fns.run_chunk(state, first, 2)
+        return fns.run_chunk(state, first, num_episodes)
 
-    run = jax.jit(jax.vmap(chunk, in_axes=(0, None)))
-    state = jax.vmap(fns.init)(runner.seed_keys(1, 2))
+    run = jax.jit(jax.vmap(run_chunk, in_axes=(0, None, None)), static_argnums=2)
+    state = jax.jit(jax.vmap(fns.init))(runner.seed_keys(1, 2))
     for first in (0, 2, 4):
-        state, _ = run(state, jnp.int32(first))
+        state, _ = run(state, jnp.int32(first), 2)
     assert len(traces) == 1
 
 
@@ -108,11 +116,16 @@ def test_scan_episode_matches_python_loop(tiny):
     es = env.reset(k_reset)
     omega0 = es.info["disturbance"]
     lo, hi = env.action_low, env.action_high
-    for t, k in enumerate(jax.random.split(k_steps, env.horizon)):
+
+    @jax.jit
+    def step(es, k):  # one step of the loop, compiled alone
         _, k_rand, _ = jax.random.split(k, 3)
         a = jax.random.uniform(k_rand, (3,), minval=lo, maxval=hi)
         a_r, _ = shield_lib.rectify(a, es.pipeline_state, state0.omega, env, fns.shield_params)
-        nxt = env.step(es, a_r)
+        return a, a_r, env.step(es, a_r)
+
+    for t, k in enumerate(jax.random.split(k_steps, env.horizon)):
+        a, a_r, nxt = step(es, k)
         stored = jax.tree.map(lambda leaf, t=t: leaf[t], state1.buffer.data)
         np.testing.assert_allclose(stored.x, es.pipeline_state, rtol=1e-6, atol=1e-6)
         np.testing.assert_allclose(stored.action, a, rtol=1e-6)
@@ -123,11 +136,17 @@ def test_scan_episode_matches_python_loop(tiny):
         es = nxt
 
 
-def test_resume_reproduces_uninterrupted_run(tiny, tmp_path, monkeypatch):
-    cfg = tiny(episodes=4)
-    full = tmp_path / "full"
+@pytest.fixture(scope="module")
+def uninterrupted(tiny, tmp_path_factory):
+    """A run trained without a stop: what every interrupted run below resumes to."""
+    cfg = tiny(episodes=6)
+    full = tmp_path_factory.mktemp("runs") / "full"
     runner.run(cfg, full, seeds=2, progress=False)
+    return cfg, full
 
+
+def test_resume_reproduces_uninterrupted_run(uninterrupted, tmp_path, monkeypatch):
+    cfg, full = uninterrupted
     cut = tmp_path / "cut"
     real_save = runner._save_checkpoint
     calls = []
@@ -156,16 +175,14 @@ def test_resume_reproduces_uninterrupted_run(tiny, tmp_path, monkeypatch):
         assert (cut / name).exists()
 
 
-def test_a_save_cut_between_its_renames_resumes_from_the_newer_checkpoint(tiny, tmp_path,
+def test_a_save_cut_between_its_renames_resumes_from_the_newer_checkpoint(uninterrupted,
+                                                                          tmp_path,
                                                                           monkeypatch):
     """An interrupt after the old checkpoint is moved aside and before the new
     one takes its name leaves no ``checkpoint``; resuming restores the new one
     (its chunk's metrics are already written) and ends where an uninterrupted
     run ends."""
-    cfg = tiny(episodes=6)
-    full = tmp_path / "full"
-    runner.run(cfg, full, seeds=2, progress=False)
-
+    cfg, full = uninterrupted
     cut = tmp_path / "cut"
     real_replace = runner.os.replace
     calls = []
