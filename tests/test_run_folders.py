@@ -13,7 +13,7 @@ import jax
 import numpy as np
 import pytest
 
-from dsrl_jax import configs, dro
+from dsrl_jax import configs, dro, evaluate
 from dsrl_jax.experiment import cli, compare, runner, xla_cache
 
 # A run folder's life cycle does not depend on the env: the probe's one-
@@ -201,7 +201,9 @@ def test_booleans_from_set_are_booleans(text, value):
         configs.get("dubins1").override(omega_normalize="false")
 
 
-def test_compare_retrains_a_cached_run_with_another_seed_count(tmp_path):
+def test_compare_retrains_a_cached_run_with_another_seed_count(tmp_path, monkeypatch):
+    # Only the nominal evaluation is read here (test_evaluate covers every shift).
+    monkeypatch.setattr(evaluate, "SHIFTS", ("nominal",))
     cfg = cli.build_config("probe", "nominal", None, TINY_SET)
     kw = dict(modes=("nominal",), episodes_eval=1, progress=False, log=lambda _: None)
     compare.compare(cfg, tmp_path, seeds=1, **kw)

@@ -22,12 +22,21 @@ from dsrl_jax.experiment import cli, records, runner
 # The ambiguity set's mask acts on the ascent's gradient whatever the objective:
 # the omega tests here use ``slack`` (the cheaper one to compile; the probe's
 # tests train ``return``).
-def test_learned_omega_stays_in_the_ambiguity_dims(tiny):
+@pytest.fixture(scope="module")
+def sweep_result(tiny):
+    """One seed sweep through ``make_train`` for the tests of its numbers: dsrl
+    with the ambiguity set on w_y alone, heading at the disc from near it, so
+    the shield acts and the ascent moves omega."""
     cfg = tiny("dsrl", omega_steps=2, omega_objective="slack",
-               # heading at the disc from near it, so the shield acts and the ascent moves
                **{"env.ambiguity_dims": (1,), "env.shift_dims": (1,),
                   "env.start": (0.8, 0.8, 0.785)})
-    _, metrics = jax.jit(jax.vmap(train.make_train(cfg)))(runner.seed_keys(0, 2))
+    fn = jax.jit(jax.vmap(train.make_train(cfg)))
+    keys = runner.seed_keys(0, 2)
+    return cfg, fn, keys, fn(keys)
+
+
+def test_learned_omega_stays_in_the_ambiguity_dims(sweep_result):
+    cfg, _, _, (_, metrics) = sweep_result
     omega = np.asarray(metrics["omega"])  # (seeds, episodes, 3); the prior mean is 0
     assert np.all(omega[..., [0, 2]] == 0.0)
     assert np.all(np.abs(omega[..., 1]) <= cfg.rho + 1e-6)
@@ -50,14 +59,6 @@ def test_omega_ascent_moves_when_the_ball_leaves_the_forces_out():
     omega = np.asarray(metrics["omega"])  # (seeds, episodes, 6)
     assert np.all(np.isfinite(omega)) and np.all(omega[..., 2:] == 0.0)
     assert np.all(np.abs(np.diff(omega[..., :2], axis=1)).sum(axis=(1, 2)) > 0)  # it moved
-
-
-@pytest.fixture(scope="module")
-def sweep_result(tiny):
-    cfg = tiny()
-    fn = jax.jit(jax.vmap(train.make_train(cfg)))
-    keys = runner.seed_keys(0, 2)
-    return cfg, fn, keys, fn(keys)
 
 
 def test_same_key_same_numbers_bitwise(sweep_result):
@@ -106,11 +107,15 @@ def test_no_retracing_between_chunks(tiny):
 
 def test_scan_episode_matches_python_loop(tiny):
     """During warm-up the episode is uniform actions -> shield -> env.step."""
-    cfg = tiny(episodes=1, warmup_steps=40)
+    cfg = tiny()  # 30 warm-up steps: the first episode's 20 steps are all warm-up
     fns = train.make_train_fns(cfg)
     env = fns.env
-    state0 = fns.init(jax.random.PRNGKey(3))
-    state1, _ = jax.jit(lambda s: fns.run_chunk(s, 0, 1))(state0)
+    # The chunk as the runner compiles it (one executable with the runs below);
+    # seed 0's first episode against the loop.
+    states = jax.jit(jax.vmap(fns.init))(runner.seed_keys(3, 2))
+    run = jax.jit(jax.vmap(fns.run_chunk, in_axes=(0, None, None)), static_argnums=2)
+    state1, _ = run(states, jnp.int32(0), 2)
+    state0 = jax.tree.map(lambda leaf: leaf[0], states)
 
     _, k_reset, k_steps, _, _ = jax.random.split(state0.key, 5)
     es = env.reset(k_reset)
@@ -126,7 +131,7 @@ def test_scan_episode_matches_python_loop(tiny):
 
     for t, k in enumerate(jax.random.split(k_steps, env.horizon)):
         a, a_r, nxt = step(es, k)
-        stored = jax.tree.map(lambda leaf, t=t: leaf[t], state1.buffer.data)
+        stored = jax.tree.map(lambda leaf, t=t: leaf[0, t], state1.buffer.data)
         np.testing.assert_allclose(stored.x, es.pipeline_state, rtol=1e-6, atol=1e-6)
         np.testing.assert_allclose(stored.action, a, rtol=1e-6)
         np.testing.assert_allclose(stored.action_rect, a_r, rtol=1e-5, atol=1e-6)
@@ -244,8 +249,8 @@ def test_force_never_deletes_a_folder_that_is_not_a_run(tiny, tmp_path):
 
 
 def test_force_keeps_the_old_run_until_the_new_one_has_a_checkpoint(tiny, tmp_path, monkeypatch):
-    run_dir = tmp_path / "r"
-    runner.run(tiny(episodes=2), run_dir, seeds=1, progress=False)
+    run_dir = tmp_path / "r"  # 2 seeds, as the runs above: the same compiled chunk
+    runner.run(tiny(episodes=2), run_dir, seeds=2, progress=False)
     old_state = (run_dir / "checkpoint" / "state.msgpack").read_bytes()
     real_save = runner._save_checkpoint
 
@@ -256,7 +261,7 @@ def test_force_keeps_the_old_run_until_the_new_one_has_a_checkpoint(tiny, tmp_pa
     monkeypatch.setattr(runner, "_save_checkpoint", interrupted_save)
     logs = []
     with pytest.raises(KeyboardInterrupt):
-        runner.run(tiny(episodes=4), run_dir, seeds=1, force=True, progress=False,
+        runner.run(tiny(episodes=4), run_dir, seeds=2, force=True, progress=False,
                    log=logs.append)
     assert (run_dir / "checkpoint" / "state.msgpack").read_bytes() == old_state
     assert json.loads((run_dir / "config.json").read_text())["episodes"] == 2
@@ -264,7 +269,7 @@ def test_force_keeps_the_old_run_until_the_new_one_has_a_checkpoint(tiny, tmp_pa
     assert not list(tmp_path.glob(".r.replaced-*"))
     # Once the new run saves, the old one is gone and nothing is left aside.
     monkeypatch.setattr(runner, "_save_checkpoint", real_save)
-    runner.run(tiny(episodes=4), run_dir, seeds=1, force=True, progress=False)
+    runner.run(tiny(episodes=4), run_dir, seeds=2, force=True, progress=False)
     assert json.loads((run_dir / "config.json").read_text())["episodes"] == 4
     assert not list(tmp_path.glob(".r.replaced-*"))
 

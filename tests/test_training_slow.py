@@ -1,5 +1,5 @@
 """Slow checks on the tuned defaults, trained as users train them
-(``runner.run``, 3 seeds, the nominal shield).
+(``runner.run``, 2 seeds, the nominal shield).
 
 What is specified here follows from the rows, not from a training outcome:
 dubins2's and quad2's sampled-data rows and quad's margin make a satisfied row
@@ -25,7 +25,8 @@ def check_rows_hold(name, tmp_path):
     config = configs.get(name).override(
         **{"env.disturbance_std": (0.0,) * len(env_cfg.disturbance_std)})
     assert config.shield == "nominal"
-    runner.run(config, tmp_path / name, seeds=3, progress=False)
+    # The check is per episode: another seed adds samples of it, not a case.
+    runner.run(config, tmp_path / name, seeds=2, progress=False)
     rows = runner.read_metrics(tmp_path / name)
     # A step that keeps the row keeps h(x+) >= (1 - k1 dt) h(x) up to float32
     # rounding of h itself: |h| stays below ~100 on these tasks (|r| < 10 m),
@@ -37,6 +38,6 @@ def check_rows_hold(name, tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", ["dubins2", "quad", "quad2"])
+@pytest.mark.parametrize("name", ["quad2", "quad", "dubins2"])  # the longest first
 def test_rows_hold_on_the_sampled_plant_when_they_know_the_disturbance(name, tmp_path):
     check_rows_hold(name, tmp_path)
