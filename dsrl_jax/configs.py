@@ -23,7 +23,7 @@ from dsrl_jax.validate import check_fields
 # migrated step by step where ``MIGRATIONS`` says what the newer fields meant
 # under the older code; any other version is refused (its run was made by
 # other code), never silently reinterpreted.
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 
 
 def _from_schema_2(data: dict) -> dict:
@@ -34,8 +34,14 @@ def _from_schema_2(data: dict) -> dict:
     return data
 
 
+def _from_schema_3(data: dict) -> dict:
+    """Schema 4 added ``omega_cvar``; before, the slack objective averaged over
+    every replay state (1)."""
+    return {**data, "omega_cvar": 1.0}
+
+
 # version -> the function that turns a stored dict of that version into the next.
-MIGRATIONS = {2: _from_schema_2}
+MIGRATIONS = {2: _from_schema_2, 3: _from_schema_3}
 # A replay buffer larger than this per seed is refused before compiling, with
 # its size in the message, rather than failing in the allocator.
 MAX_BUFFER_GIB = 8
@@ -67,6 +73,9 @@ class Config:
             ``slack`` (the shield's correction over replay states) or
             ``critic`` (the critic's value of the shielded action there).
         omega_states: replay states per ascent step of ``slack`` and ``critic``.
+        omega_cvar: the share beta in (0, 1] of those states that ``slack``
+            averages over, those the shield corrects most (CVaR_beta,
+            ``dro.upper_tail_mean``); 1 is the plain mean. ``slack`` only.
         omega_normalize: normalised-gradient ascent (see ``dro.ascent_step``).
         eval_episodes: deterministic evaluation rollouts per training episode
             (their success and violations are the run's reported figures).
@@ -85,6 +94,7 @@ class Config:
     omega_samples: int = 4
     omega_objective: str = "return"
     omega_states: int = 256
+    omega_cvar: float = 1.0
     omega_normalize: bool = True
     eval_episodes: int = 1
 
@@ -105,6 +115,11 @@ class Config:
                      "omega_states", "eval_episodes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)}")
+        if not 0.0 < self.omega_cvar <= 1.0:
+            raise ValueError(f"omega_cvar must be in (0, 1], got {self.omega_cvar}")
+        if self.omega_cvar < 1.0 and self.omega_objective != "slack":
+            raise ValueError(f"omega_cvar {self.omega_cvar} applies to the slack objective "
+                             f"only, not {self.omega_objective!r}")
         if self.omega_steps < 0:
             raise ValueError(f"omega_steps must be >= 0, got {self.omega_steps}")
         env = self.make_env()

@@ -13,13 +13,15 @@ An objective is a function ``(omega, context) -> loss`` of ``OBJECTIVES``,
 chosen by ``config.omega_objective``: ``return`` is the paper's eq. loss over
 differentiable rollouts (``return_loss``); ``slack`` is the shield's own value
 over replay states (``slack_loss``), which sees safety where the return does
-not; ``critic`` is the paper's Algorithm 1 read on replay transitions
+not (``omega_cvar < 1``: over the most corrected share of the states only);
+``critic`` is the paper's Algorithm 1 read on replay transitions
 (``critic_loss``), the learned critic's value of the shielded action. A new
 objective is a new function here, not an edit of the trainer.
 """
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import jax
@@ -33,7 +35,7 @@ from dsrl_jax.learner.networks import make_networks
 from dsrl_jax.policy import make_actor
 
 __all__ = ["OBJECTIVES", "WorstCase", "ascent_step", "critic_loss", "make_worst_case",
-           "project_ball", "return_loss", "sample_in_ball", "slack_loss"]
+           "project_ball", "return_loss", "sample_in_ball", "slack_loss", "upper_tail_mean"]
 
 
 def ascent_step(omega, grad, center, rho, lr, normalize: bool = True):
@@ -62,8 +64,23 @@ def return_loss(env, actor, shield_params, gamma, omega, x0s, omega0s, horizon=N
     return jnp.mean(jax.vmap(one)(x0s, omega0s))
 
 
-def slack_loss(env, actor, shield_params, omega, xs, obs):
-    """The shield's own value over states: ``mean_i ||u_R(x_i; omega) - u_i||^2``.
+def upper_tail_mean(values: jax.Array, share: float = 1.0) -> jax.Array:
+    """CVaR_share of ``values`` (one axis): the mean of the largest
+    ``ceil(share * len)`` of them (at least one); ``share = 1`` is the mean.
+    ``share`` is static: it fixes how many values are kept."""
+    if not 0.0 < share <= 1.0:
+        raise ValueError(f"share must be in (0, 1], got {share}")
+    count = max(1, math.ceil(share * values.shape[0]))
+    if count == values.shape[0]:
+        return jnp.mean(values)
+    return jnp.mean(jax.lax.top_k(values, count)[0])
+
+
+def slack_loss(env, actor, shield_params, omega, xs, obs, share: float = 1.0):
+    """The shield's own value over states: ``mean_i ||u_R(x_i; omega) - u_i||^2``,
+    or with ``share < 1`` its CVaR: the mean over the ``share`` of states where
+    the shield moves the proposal most (``upper_tail_mean``), so omega follows
+    the most critical states rather than the typical one.
 
     ``u_i = clip(actor(obs_i))`` is the policy's proposal and ``u_R`` the
     shield's answer for rows built with ``omega``. The QP's optimal value grows
@@ -80,7 +97,7 @@ def slack_loss(env, actor, shield_params, omega, xs, obs):
         u_r, _ = shield_lib.rectify(u, x, omega, env, shield_params)
         return jnp.sum(jnp.square(u_r - u))
 
-    return jnp.mean(jax.vmap(one)(xs, obs))
+    return upper_tail_mean(jax.vmap(one)(xs, obs), share)
 
 
 def critic_loss(env, actor, q_value, shield_params, omega, xs, obs):
@@ -130,7 +147,8 @@ def _slack_objective(omega, ctx: Context):
     cfg = ctx.config
     batch = buffer_sample(ctx.buffer, ctx.key, cfg.omega_states)
     actor = make_actor(cfg, ctx.learner.actor_params)
-    return slack_loss(ctx.env, actor, cfg.shield_params, omega, batch.x, batch.obs)
+    return slack_loss(ctx.env, actor, cfg.shield_params, omega, batch.x, batch.obs,
+                      cfg.omega_cvar)
 
 
 def _critic_objective(omega, ctx: Context):

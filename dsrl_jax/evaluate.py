@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from dsrl_jax import rollout
-from dsrl_jax.policy import load_policy, make_actor
+from dsrl_jax.policy import load_policy
 
 SHIFTS = ("nominal", "adversarial", "random", "beyond", "refined")
 # The refined adversary: its grid of directions and its descent (the step is
@@ -88,7 +88,7 @@ def _episode_fn(policy, metrics=_episode_metrics):
 
     def one(actor_params, omega_hat, shift, k):
         s0 = env.reset(k)
-        return metrics(env, make_actor(policy.config, actor_params), omega_hat,
+        return metrics(env, policy.make_actor(actor_params), omega_hat,
                        policy.shield_params,
                        s0.pipeline_state, s0.info["disturbance"] + shift)
 
@@ -118,7 +118,7 @@ def _refine_fn(policy):
     def objective(shift, actor_params, omega_hat, keys):
         def one(k):
             s0 = env.reset(k)
-            traj = rollout.rollout(env, make_actor(policy.config, actor_params),
+            traj = rollout.rollout(env, policy.make_actor(actor_params),
                                    s0.pipeline_state, s0.info["disturbance"] + shift,
                                    omega_hat, policy.shield_params)
             return soft_min(traj.barriers)

@@ -46,10 +46,11 @@ def make_actor(config: Config, actor_params):
     return actor
 
 
-def make_policy(config: Config, actor_params, omega):
-    """``policy(x) -> u_r``: the shielded deterministic action at physical state x."""
+def make_policy(config: Config, actor_params, omega, actor=None):
+    """``policy(x) -> u_r``: the shielded deterministic action at physical state x
+    (of ``actor``, default ``make_actor(config, actor_params)``)."""
     env = config.make_env()
-    actor = make_actor(config, actor_params)
+    actor = make_actor(config, actor_params) if actor is None else actor
     params = config.shield_params
 
     def policy(x):
@@ -83,15 +84,27 @@ class LoadedPolicy:
         shield: the shield mode name; ``shield_params``: its ``ShieldParams``.
         omega: (seeds, n) the shield's disturbance: learned (dsrl) or nominal.
         actor_params: every seed's actor parameters (leading seed axis).
+
+    ``actor_factory(seed_params) -> actor(obs)`` builds one seed's raw actor
+    (default: this project's DDPG actor, ``make_actor``); another agent's
+    policy (e.g. ``brax_agents.policy_from_brax``) plugs in here and is then
+    shielded and evaluated like the project's own.
     """
 
-    def __init__(self, config: Config, actor_params, omega):
+    def __init__(self, config: Config, actor_params, omega, actor_factory=None):
         self.config = config
         self.env = config.make_env()
         self.shield = config.shield
         self.shield_params = config.shield_params
         self.actor_params = actor_params
         self.omega = jnp.asarray(omega)
+        self._actor_factory = actor_factory
+
+    def make_actor(self, seed_params):
+        """The raw actor ``mu(obs)`` of one seed's parameters (jittable in them)."""
+        if self._actor_factory is None:
+            return make_actor(self.config, seed_params)
+        return self._actor_factory(seed_params)
 
     @property
     def num_seeds(self) -> int:
@@ -106,12 +119,12 @@ class LoadedPolicy:
 
     def actor(self, seed: int = 0):
         """mu(obs) of one seed, before the shield."""
-        return make_actor(self.config, self.seed_params(seed))
+        return self.make_actor(self.seed_params(seed))
 
     def policy(self, seed: int = 0, omega_hat=None):
         """The shielded policy ``x -> u_r`` of one seed (its own omega by default)."""
         omega = self.omega[self.seed_index(seed)] if omega_hat is None else omega_hat
-        return make_policy(self.config, self.seed_params(seed), omega)
+        return make_policy(self.config, self.seed_params(seed), omega, self.actor(seed))
 
     def with_shield(self, mode: str, omega=None) -> LoadedPolicy:
         """The same actors behind another shield: ``mode`` with ``omega`` per
@@ -127,7 +140,7 @@ class LoadedPolicy:
         if omega.shape != self.omega.shape:
             raise ValueError(f"omega must have shape {self.omega.shape} (seeds, n), "
                              f"got {omega.shape}")
-        return LoadedPolicy(config, self.actor_params, omega)
+        return LoadedPolicy(config, self.actor_params, omega, self._actor_factory)
 
     def seed_index(self, seed: int) -> int:
         self.seed_params(seed)  # validates

@@ -51,7 +51,8 @@ def finite(tree):
 
 # brax compiles each trainer per env (~30-50 s here): PPO on every env and SAC
 # on one keep `make test` in its budget; SAC on the others runs in the slow suite.
-CASES = ([("ppo", name) for name in envs.names()] + [("sac", "dubins1")]
+# PPO on dubins1 is the shielded training below (the registry's env, wrapped).
+CASES = ([("ppo", name) for name in envs.names() if name != "dubins1"] + [("sac", "dubins1")]
          + [pytest.param("sac", name, marks=pytest.mark.slow)
             for name in envs.names() if name != "dubins1"])
 
@@ -116,7 +117,8 @@ def test_brax_ppo_learns_shielded_without_a_violating_training_step():
     training step of a shielded PPO crosses h = 0, while the shield does act.
     brax sums the per-step metrics over each finished episode."""
     env = ShieldWrapper(brax_envs.get_environment("dsrl_dubins1"), "nominal")
-    _, _, logged = run_ppo(env, num_timesteps=4096)
+    params, metrics, logged = run_ppo(env, num_timesteps=4096)
+    assert finite(params) and "eval/episode_reward" in metrics
     episodes = [m for m in logged if "episode/violation" in m]
     assert episodes, "brax logged no finished training episode"
     assert max(float(m["episode/violation"]) for m in episodes) == 0.0

@@ -130,3 +130,56 @@ def test_slack_gradient_is_the_envelope_minus_two_lambda_grad_b(name):
         g, w = np.asarray(grads[feasible]), np.asarray(wants[feasible])
         scale = 1.0 + np.abs(w).max()
         np.testing.assert_allclose(g, w, rtol=0, atol=1e-9 * scale)
+
+
+def test_upper_tail_mean_is_the_mean_of_the_largest_share():
+    values = jnp.array([1.0, 5.0, 3.0, 2.0])
+    assert float(dro.upper_tail_mean(values, 1.0)) == 2.75  # the mean
+    assert float(dro.upper_tail_mean(values, 0.5)) == 4.0  # (5 + 3) / 2
+    assert float(dro.upper_tail_mean(values, 0.3)) == 4.0  # ceil(1.2) = 2 values
+    assert float(dro.upper_tail_mean(values, 0.01)) == 5.0  # at least one: the max
+    for bad in (0.0, -0.5, 1.5):
+        with pytest.raises(ValueError, match="share"):
+            dro.upper_tail_mean(values, bad)
+
+
+@pytest.mark.parametrize("name", ["dubins1", "quad"])
+def test_slack_cvar_is_the_mean_over_the_most_corrected_states(name):
+    """CVaR_beta of the slack: its value and omega-gradient are those of the
+    plain slack over the ceil(beta n) states with the largest correction,
+    each computed on its own (float64; the kept states are strictly larger
+    than the rest, so the selection is locally constant)."""
+    with jax.enable_x64(True):
+        cfg, env, xs, us, omega = _cases(name, n=64)
+        # ``slack_loss`` proposes actor(obs_i) at x_i: with the identity as the
+        # actor and the proposals as the "observations", state i gets us[i].
+        def loss(w, x, u, share=1.0):
+            return dro.slack_loss(env, lambda o: o, cfg.shield_params, w, x, u, share)
+
+        def alone(x, u):  # one state's slack and its gradient, on its own
+            return jax.value_and_grad(loss)(omega, x[None], u[None])
+
+        per_state, grads = map(np.asarray, jax.jit(jax.vmap(alone))(xs, us))
+        assert np.sum(per_state > 0) >= 8  # the shield acts on enough states to choose from
+        keep = np.argsort(per_state)[-8:]  # beta = 8 / 64
+        assert per_state[keep].min() > np.sort(per_state)[-9]
+        grads = grads[keep]
+        value, grad = jax.jit(jax.value_and_grad(loss), static_argnums=3)(omega, xs, us, 8 / 64)
+        np.testing.assert_allclose(float(value), per_state[keep].mean(), rtol=1e-12)
+        # The same QP solves and VJPs, summed in another order: rounding of
+        # O(|grad|) numbers, far below 1e-9 relative in float64.
+        np.testing.assert_allclose(np.asarray(grad), grads.mean(axis=0), rtol=1e-9,
+                                   atol=1e-12 * max(1.0, float(np.max(np.abs(grads)))))
+        # beta = 1 is the plain mean over all states.
+        np.testing.assert_allclose(float(jax.jit(loss)(omega, xs, us)), per_state.mean(),
+                                   rtol=1e-12)
+
+
+def test_omega_cvar_is_a_share_of_the_slack_objective_only():
+    base = configs.get("quad").override(shield="dsrl")
+    assert base.override(omega_objective="slack", omega_cvar=0.1).omega_cvar == 0.1
+    for bad in (0.0, 1.5, -0.1):
+        with pytest.raises(ValueError, match="omega_cvar"):
+            base.override(omega_objective="slack", omega_cvar=bad)
+    with pytest.raises(ValueError, match="slack objective only"):
+        base.override(omega_objective="critic", omega_cvar=0.5)

@@ -295,7 +295,9 @@ def test_sharded_seeds_match_one_device(tiny, tmp_path):
     """)
     out = {}
     for devices in (1, 4):
-        env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
+        flags = (f"{os.environ.get('XLA_FLAGS', '')} "
+                 f"--xla_force_host_platform_device_count={devices}")
+        env = dict(os.environ, XLA_FLAGS=flags.strip())
         res = subprocess.run([sys.executable, "-c", script, str(tmp_path / f"d{devices}")],
                              env=env, capture_output=True, text=True, check=True)
         out[devices] = json.loads(res.stdout.strip().splitlines()[-1])
