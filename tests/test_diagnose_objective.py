@@ -2,6 +2,7 @@
 c + rho (tests/test_probe.py), and the records table it feeds."""
 
 import json
+import shutil
 
 import pytest
 
@@ -32,10 +33,12 @@ def test_the_learned_omega_meets_its_first_order_condition_on_the_probe(slack_ru
         assert row["foc_angle_deg"] == 0.0 and row["envelope_vs_gradient_deg"] == 0.0
 
 
-def test_a_run_that_is_not_dsrl_is_refused_in_one_line(tmp_path, capsys):
+def test_a_run_that_is_not_dsrl_is_refused_in_one_line(slack_run, tmp_path, capsys):
+    # The dsrl run's files under a config of the nominal shield: a nominal run.
     run_dir = tmp_path / "nominal"
-    runner.run(configs.get("probe").override(shield="nominal", episodes=2), run_dir, seeds=1,
-               progress=False, log=lambda *_: None)
+    shutil.copytree(slack_run, run_dir)
+    config = json.loads((run_dir / "config.json").read_text())
+    (run_dir / "config.json").write_text(json.dumps({**config, "shield": "nominal"}))
     assert diagnose_objective.main(["--run", str(run_dir)]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "needs dsrl" in err

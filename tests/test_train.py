@@ -14,8 +14,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dsrl_jax import configs, train
+from dsrl_jax import configs, dro, train
 from dsrl_jax import shield as shield_lib
+from dsrl_jax.buffer import Transition, buffer_add_batch
 from dsrl_jax.experiment import cli, records, runner
 
 
@@ -46,19 +47,40 @@ def test_learned_omega_stays_in_the_ambiguity_dims(sweep_result):
 
 def test_omega_ascent_moves_when_the_ball_leaves_the_forces_out():
     """dubins2 with the ambiguity set on the position drift only: the forces of
-    omega stay at the prior mean 0, where the rows' gradient must be finite."""
+    omega stay at the prior mean 0, where the rows' gradient must be finite,
+    and the ascent moves the drift. ``dro``'s own episode update, as training
+    calls it, on replay states of cars heading into the disc at 0.5 m/s from
+    0.1-0.3 m off its edge (where the sampled rows bind)."""
     cfg = configs.get("dubins2").override(
-        shield="dsrl", episodes=4, chunk_episodes=2, warmup_steps=30, buffer_capacity=500,
-        omega_steps=2, omega_objective="slack", **{"env.horizon": 20, "env.ambiguity_dims": (0, 1),
-                          # heading into the disc, so the shield acts and omega matters
-                          "env.start": (0.6, 0.6, 0.0, 0.4, 0.4, 0.0), "env.rho": 0.2,
-                          "env.start_spread": (0.0,) * 6,
-                          "env.shift_dims": (0, 1), "ddpg.batch_size": 16,
-                          "ddpg.actor_hidden": (16,), "ddpg.critic_hidden": (16,)})
-    _, metrics = jax.jit(jax.vmap(train.make_train(cfg)))(runner.seed_keys(0, 2))
-    omega = np.asarray(metrics["omega"])  # (seeds, episodes, 6)
-    assert np.all(np.isfinite(omega)) and np.all(omega[..., 2:] == 0.0)
-    assert np.all(np.abs(np.diff(omega[..., :2], axis=1)).sum(axis=(1, 2)) > 0)  # it moved
+        shield="dsrl", omega_steps=2, omega_objective="slack", omega_states=64,
+        buffer_capacity=64, **{"env.ambiguity_dims": (0, 1), "env.rho": 0.2,
+                               "env.shift_dims": (0, 1), "ddpg.actor_hidden": (16,),
+                               "ddpg.critic_hidden": (16,)})
+    env = cfg.make_env()
+    state = train.make_train_fns(cfg).init(jax.random.PRNGKey(0))
+    (cx, cy, radius), = env.config.obstacles
+    angle = jnp.linspace(0.0, 2 * jnp.pi, 64, endpoint=False)
+    gap = radius + jnp.linspace(0.1, 0.3, 64)
+    xs = jnp.stack([cx + gap * jnp.cos(angle), cy + gap * jnp.sin(angle),
+                    angle + jnp.pi, -0.5 * jnp.cos(angle), -0.5 * jnp.sin(angle),
+                    jnp.zeros(64)], axis=1).astype(jnp.float32)
+    obs = jax.vmap(env.observation)(xs)
+    zeros = jnp.zeros((64, env.action_size))
+    batch = Transition(obs=obs, x=xs, action=zeros, action_rect=zeros, reward=jnp.zeros(64),
+                       next_obs=obs, next_x=xs, done=jnp.zeros(64), omega0=jnp.zeros_like(xs))
+    buffer = buffer_add_batch(state.buffer, batch)
+    update = jax.jit(dro.make_worst_case(cfg, env).update)
+    omega, key = state.omega, jax.random.PRNGKey(1)
+    path = [omega]
+    for _ in range(3):
+        key, sub = jax.random.split(key)
+        omega, loss = update(omega, state.learner, buffer, sub)
+        path.append(omega)
+    path = np.asarray(path)
+    assert np.all(np.isfinite(path)) and np.all(path[:, 2:] == 0.0)
+    assert float(loss) > 0  # the shield acts on these states
+    assert np.abs(np.diff(path[:, :2], axis=0)).sum() > 0  # it moved
+    assert np.all(np.linalg.norm(path[:, :2], axis=1) <= cfg.rho + 1e-6)
 
 
 def test_same_key_same_numbers_bitwise(sweep_result):
