@@ -1,23 +1,34 @@
-"""brax's agents on the envs: actions from the unit box, and their policies
-evaluated by the project's own evaluation.
+"""brax's agents on the envs: actions from the unit box, fresh episodes, and
+their policies evaluated by the project's own evaluation.
 
 brax's PPO and SAC act through a tanh: their actions lie in [-1, 1]^m. The
 envs' boxes do not (quad's thrust is 6.81-12.81 N), so ``UnitActionWrapper``
 maps [-1, 1]^m affinely onto the box before the shield and the plant see the
-action. ``policy_from_brax`` turns a trained brax policy (per seed) into a
+action. brax's ``AutoResetWrapper`` restarts every env slot from its first
+start and keeps its first disturbance draw for the whole training (it
+restores ``first_pipeline_state``/``first_obs`` and leaves ``info`` alone);
+``wrap_for_training``, passed as a brax trainer's ``wrap_env_fn``, redraws
+both for every episode, as the project's own training does.
+``policy_from_brax`` turns a trained brax policy (per seed) into a
 ``LoadedPolicy``, so ``dsrl_jax.evaluate`` puts it behind any shield and
 under every shift, on the same episodes as the project's DDPG.
 """
 
 from __future__ import annotations
 
+import contextlib
+import io
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dsrl_jax.configs import Config
-from dsrl_jax.envs.base import ControlAffineEnv, State, Wrapper  # brax's, imported quietly
-from dsrl_jax.policy import LoadedPolicy, action_bounds
+with contextlib.redirect_stdout(io.StringIO()):  # brax's optional backends, as in envs.base
+    from brax.envs.wrappers.training import EpisodeWrapper, VmapWrapper
+
+from dsrl_jax.configs import Config  # noqa: E402
+from dsrl_jax.envs.base import ControlAffineEnv, State, Wrapper  # noqa: E402
+from dsrl_jax.policy import LoadedPolicy, action_bounds  # noqa: E402
 
 
 def unit_to_box(action: jax.Array, low, high) -> jax.Array:
@@ -44,6 +55,54 @@ class UnitActionWrapper(Wrapper):
         return self.env.step(state, unit_to_box(action, self._low, self._high))
 
 
+class RedrawAutoResetWrapper(Wrapper):
+    """brax's auto-reset, but a finished episode restarts from a fresh
+    ``reset`` of the plant: a new start state, disturbance draw and noise key
+    (every key the plant's ``reset`` puts in ``info``). Wraps a batched
+    ``EpisodeWrapper``; ``batched_reset`` is the plant's vmapped ``reset``."""
+
+    def __init__(self, env, batched_reset):
+        super().__init__(env)
+        self._fresh = batched_reset
+
+    def reset(self, rng: jax.Array) -> State:
+        state = self.env.reset(rng)
+        keys = jax.vmap(lambda k: jax.random.fold_in(k, 1))(rng)  # apart from reset's own
+        return state.replace(info={**state.info, "redraw_key": keys})
+
+    def step(self, state: State, action: jax.Array) -> State:
+        info = dict(state.info)
+        if "steps" in info:  # as brax's auto-reset: a done slot's count starts again
+            info["steps"] = jnp.where(state.done, jnp.zeros_like(info["steps"]), info["steps"])
+        state = self.env.step(state.replace(info=info, done=jnp.zeros_like(state.done)), action)
+        split = jax.vmap(jax.random.split)(state.info["redraw_key"])
+        fresh = self._fresh(split[:, 1])
+        done = state.done
+
+        def pick(new, old):
+            where = jnp.reshape(done, done.shape + (1,) * (old.ndim - done.ndim)) > 0
+            return jnp.where(where, new, old)
+
+        info = dict(state.info)
+        for name, value in fresh.info.items():
+            info[name] = jax.tree.map(pick, value, info[name])
+        info["redraw_key"] = split[:, 0]
+        return state.replace(pipeline_state=jax.tree.map(pick, fresh.pipeline_state,
+                                                         state.pipeline_state),
+                             obs=pick(fresh.obs, state.obs), info=info)
+
+
+def wrap_for_training(env, episode_length: int = 1000, action_repeat: int = 1,
+                      randomization_fn=None):
+    """brax's ``envs.training.wrap`` with ``RedrawAutoResetWrapper`` in place of
+    its auto-reset; pass it as brax's trainers' ``wrap_env_fn``."""
+    if randomization_fn is not None:
+        raise ValueError("wrap_for_training does not take brax's randomization_fn")
+    vmapped = VmapWrapper(env)
+    return RedrawAutoResetWrapper(EpisodeWrapper(vmapped, episode_length, action_repeat),
+                                  vmapped.reset)
+
+
 def policy_from_brax(config: Config, make_policy, params, omega=None) -> LoadedPolicy:
     """A brax agent as a ``LoadedPolicy`` behind ``config``'s shield.
 
@@ -51,8 +110,9 @@ def policy_from_brax(config: Config, make_policy, params, omega=None) -> LoadedP
         config: the env and shield (``config.shield``, ``config.kappa``/``rho``
             via its env config) the agent is evaluated behind.
         make_policy: brax's ``make_inference_fn(networks)`` (PPO or SAC).
-        params: brax's policy parameters ``(normalizer, policy)`` with a
-            leading seed axis on every leaf (one trained agent per seed).
+        params: brax's policy parameters ``(normalizer, policy)`` (the first
+            two of what PPO's or SAC's ``train`` returns) with a leading seed
+            axis on every leaf (one trained agent per seed).
         omega: (seeds, n) the shield's disturbance; default the prior's mean.
 
     The actor is brax's deterministic action (the distribution's mode) mapped
@@ -60,10 +120,16 @@ def policy_from_brax(config: Config, make_policy, params, omega=None) -> LoadedP
     applied it in training.
     """
     low, high = action_bounds(config)
-    seeds = int(jax.tree.leaves(params)[0].shape[0])
-    if omega is None:
-        centre = config.make_env().disturbance_mean
-        omega = jnp.tile(centre[None], (seeds, 1))
+    leads = {int(jnp.shape(leaf)[0]) if jnp.ndim(leaf) else None
+             for leaf in jax.tree.leaves(params)}
+    if len(leads) != 1 or None in leads:
+        raise ValueError("params need a leading seed axis on every leaf, e.g. "
+                         "jax.tree.map(lambda a: jnp.asarray(a)[None], params[:2]) for one agent")
+    seeds = leads.pop()
+    centre = config.make_env().disturbance_mean
+    omega = jnp.tile(centre[None], (seeds, 1)) if omega is None else jnp.asarray(omega)
+    if omega.shape != (seeds, centre.shape[0]):
+        raise ValueError(f"omega must have shape {(seeds, centre.shape[0])}, got {omega.shape}")
 
     def actor_factory(seed_params):
         act = make_policy(seed_params, deterministic=True)

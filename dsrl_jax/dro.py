@@ -70,7 +70,8 @@ def upper_tail_mean(values: jax.Array, share: float = 1.0) -> jax.Array:
     ``share`` is static: it fixes how many values are kept."""
     if not 0.0 < share <= 1.0:
         raise ValueError(f"share must be in (0, 1], got {share}")
-    count = max(1, math.ceil(share * values.shape[0]))
+    # Rounded first: 0.07 * 100 is 7.000000000000001 in floating point, not 8 states.
+    count = max(1, math.ceil(round(share * values.shape[0], 9)))
     if count == values.shape[0]:
         return jnp.mean(values)
     return jnp.mean(jax.lax.top_k(values, count)[0])

@@ -2,9 +2,11 @@
 
 Each (env, agent, shield) trains brax's own trainer (``brax.training.agents.
 ppo`` / ``sac``) on ``UnitActionWrapper(ShieldWrapper(env, shield))``, one
-call per seed, and is then evaluated by ``dsrl_jax.evaluate`` behind the same
-shield, on the same episodes and under the same adversary as the committed
-DDPG comparison of that env (``docs/results/<env>.json``). Measured:
+call per seed, with the env and shield of the committed DDPG comparison of
+that env (``docs/results/<env>.json``, its stored config) and a fresh start
+and disturbance draw per episode (``brax_agents.wrap_for_training``); it is
+then evaluated by ``dsrl_jax.evaluate`` behind the same shield, on the same
+episodes and under the same adversary as that comparison. Measured:
 
 - training-time safety: the share of training episodes with a step below a
   barrier (no shift, the agent's own exploration), counted on the host from
@@ -32,10 +34,11 @@ import jax
 import numpy as np
 
 # dsrl_jax first: it imports brax quietly (brax's optional backends print on import).
-from dsrl_jax import ShieldWrapper, configs, envs, evaluate  # isort: skip
-from dsrl_jax.brax_agents import UnitActionWrapper, policy_from_brax  # isort: skip
+from dsrl_jax import ShieldWrapper, configs, evaluate  # isort: skip
+from dsrl_jax.brax_agents import (UnitActionWrapper, policy_from_brax,  # isort: skip
+                                  wrap_for_training)
+from dsrl_jax.configs import Config  # isort: skip
 from dsrl_jax.envs.base import Wrapper  # isort: skip
-from brax.envs.wrappers import training as brax_training  # noqa: E402
 from brax.training.agents.ppo import networks as ppo_networks  # noqa: E402
 from brax.training.agents.ppo import train as ppo  # noqa: E402
 from brax.training.agents.sac import networks as sac_networks  # noqa: E402
@@ -54,8 +57,8 @@ DOC = Path("docs/results.md")
 START, END = "<!-- brax-agents:start -->", "<!-- brax-agents:end -->"
 
 # brax's usual continuous-control settings scaled to two CPU cores. PPO is
-# on-policy: it gets 5x the env steps DDPG trains on (30k on dubins1, 40k
-# on quad per seed);
+# on-policy: it gets 5x the env steps DDPG trains on (DDPG 30k on dubins1 and
+# 40k on quad per seed, so PPO 150k and 200k);
 # SAC, off-policy like DDPG, the same steps and one gradient step per env step.
 HIDDEN = (64, 64)
 PPO = dict(num_envs=32, batch_size=32, num_minibatches=4, unroll_length=20,
@@ -96,18 +99,29 @@ class _Tallied(Wrapper):
 
 
 def _wrap_counting(train_env, tally):
-    """brax's ``wrap_env_fn``: its own training wrappers, tallied on the training
+    """brax's ``wrap_env_fn``: ``wrap_for_training``, tallied on the training
     env only (brax wraps its evaluation env with the same function)."""
     def wrap(env, **kw):
-        wrapped = brax_training.wrap(env, **kw)
+        wrapped = wrap_for_training(env, **kw)
         return _Tallied(wrapped, tally) if env is train_env else wrapped
     return wrap
 
 
-def train_one(agent: str, name: str, shield: str, seed: int, steps: int):
-    """One brax training; returns (make_policy, params, tally, seconds)."""
+def reference_config(name: str) -> Config:
+    """The env's default config, refused unless its env settings (plant, rows,
+    kappa, rho) are those the committed DDPG comparison stored."""
+    config = configs.get(name)
+    if json.loads(config.to_json())["env_config"] != ddpg_reference(name)["config"]["env_config"]:
+        raise ValueError(f"{name}: the committed comparison was trained on other env settings "
+                         "than the default config's; retrain it first (make reproduce)")
+    return config
+
+
+def train_one(agent: str, config: Config, shield: str, seed: int, steps: int):
+    """One brax training on ``config``'s env; returns (make_policy, params,
+    tally, seconds)."""
     def make_env():
-        return UnitActionWrapper(ShieldWrapper(envs.make(name), shield))
+        return UnitActionWrapper(ShieldWrapper(config.make_env(), shield))
 
     env, eval_env, tally = make_env(), make_env(), TrainingTally()
     common = dict(environment=env, eval_env=eval_env, num_timesteps=steps,
@@ -131,17 +145,18 @@ def ddpg_reference(name: str) -> dict:
 def measure(name: str, agent: str, shield: str, seeds: int, log=print) -> dict:
     ref = ddpg_reference(name)
     shift = headline_shift(ref)
-    steps = BUDGET[agent] * ref["episodes"] * configs.get(name).env_config.horizon
+    config = reference_config(name).override(shield=shield)
+    steps = BUDGET[agent] * ref["episodes"] * config.env_config.horizon
     trained, tallies, seconds = [], [], []
     for seed in range(seeds):
-        make_policy, params, tally, sec = train_one(agent, name, shield, seed, steps)
+        make_policy, params, tally, sec = train_one(agent, config, shield, seed, steps)
         trained.append(params)
         tallies.append(tally)
         seconds.append(sec)
         log(f"{name} {agent} {shield} seed {seed}: {tally.episodes} training episodes, "
             f"{tally.violating_episodes} violating, {sec:.0f} s")
     stacked = jax.tree.map(lambda *leaves: np.stack(leaves), *trained)
-    policy = policy_from_brax(configs.get(name).override(shield=shield), make_policy, stacked)
+    policy = policy_from_brax(config, make_policy, stacked)
     evals = {s: evaluate.evaluate(policy, s, EVAL_EPISODES) for s in ("nominal", shift)}
     return {"env": name, "agent": agent, "shield": shield, "seeds": seeds,
             "machine": machine.describe(), "date": time.strftime("%Y-%m-%d"),
@@ -176,15 +191,15 @@ def table(data: dict) -> str:
             mode = ref["modes"].get(shield)
             if mode is not None:
                 ev = mode["eval"]
-                steps = ref["episodes"] * configs.get(name).env_config.horizon
+                steps = ref["episodes"] * reference_config(name).env_config.horizon
                 lines.append(f"| {name} | {shield} | DDPG (this project) | {steps:,} | "
                              f"{training_safety(mode['train'])} | "
                              f"{_pooled(ev['nominal'], 'success_rate')} | "
                              f"{_pooled(ev[r['headline_shift']], 'violation_rate')} | "
                              f"{_pooled(ev[r['headline_shift']], 'success_rate')} |")
         t, ev = r["train"], r["eval"]
-        lines.append(f"| {name} | {shield} | brax {r['agent'].upper()} | "
-                     f"{r['env_steps_per_seed']:,} | "
+        ran = sum(t["steps"]) // len(t["steps"])  # brax rounds the budget up to its batches
+        lines.append(f"| {name} | {shield} | brax {r['agent'].upper()} | {ran:,} | "
                      f"{_share(t['violating_episodes'], t['episodes'])} | "
                      f"{_pooled(ev['nominal'], 'success_rate')} | "
                      f"{_pooled(ev[r['headline_shift']], 'violation_rate')} | "
@@ -247,7 +262,7 @@ def main(argv=None) -> int:
         DOC.write_text(new)
         return 0
     xla_cache.enable()
-    data = {"command": "python -m experiments.brax_agents " + " ".join(argv or sys.argv[1:]),
+    data = {"command": " ".join(["python -m experiments.brax_agents", *(argv or sys.argv[1:])]),
             "ppo": PPO, "sac": SAC, "hidden": HIDDEN,
             "budget_vs_ddpg": BUDGET, "runs": []}
     if committed.exists():  # keep measured rows that this call does not redo

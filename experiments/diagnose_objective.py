@@ -8,7 +8,8 @@ on the ball's boundary has g along omega - c (the first-order condition of
 ``max J s.t. ||omega - c|| <= rho``); the angle between them says how far the
 ascent's end is from one. For the ``slack`` objective the script also forms
 the envelope direction -sum_i sum_j lam_ij grad_omega (a_j . u_R + b_j) from the
-QP's multipliers at the same states, independently of autodiff through the QP.
+QP's multipliers at the same states (those the objective averages over),
+independently of autodiff through the QP.
 Both angles are computed on the ambiguity components only.
 
 Run: .venv/bin/python -m experiments.diagnose_objective --run runs/quad-dsrl-slack
@@ -19,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -35,7 +37,9 @@ from dsrl_jax.policy import make_actor
 
 
 def _envelope(config, env, learner, batch, omega):
-    """-sum_j lam_j grad_omega (a_j . u_R + b_j), mean over the batch's states."""
+    """-sum_j lam_j grad_omega (a_j . u_R + b_j), mean over the batch's states
+    (with ``omega_cvar < 1``, over the share the shield corrects most, as the
+    objective averages)."""
     actor = make_actor(config, learner.actor_params)
     lo, hi = env.action_low, env.action_high
 
@@ -47,9 +51,12 @@ def _envelope(config, env, learner, batch, omega):
             A, b = shield_lib.shield_rows(env, x, w, config.shield_params)
             return A @ jax.lax.stop_gradient(u_r) + b
 
-        return -2.0 * info.multipliers @ jax.jacobian(row)(omega)
+        return -2.0 * info.multipliers @ jax.jacobian(row)(omega), jnp.sum(jnp.square(u_r - u))
 
-    return jnp.mean(jax.vmap(one)(batch.x, batch.obs), axis=0)
+    directions, slacks = jax.vmap(one)(batch.x, batch.obs)
+    count = max(1, math.ceil(round(config.omega_cvar * slacks.shape[0], 9)))  # as dro's
+    kept = jax.lax.top_k(slacks, count)[1]
+    return jnp.mean(directions[kept], axis=0)
 
 
 def diagnose(run_dir: Path, states: int) -> dict:

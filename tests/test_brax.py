@@ -119,6 +119,7 @@ def test_brax_ppo_learns_shielded_without_a_violating_training_step():
     env = ShieldWrapper(brax_envs.get_environment("dsrl_dubins1"), "nominal")
     params, metrics, logged = run_ppo(env, num_timesteps=4096)
     assert finite(params) and "eval/episode_reward" in metrics
+    assert finite({k: v for k, v in metrics.items() if np.ndim(v) == 0 and k.startswith("eval/")})
     episodes = [m for m in logged if "episode/violation" in m]
     assert episodes, "brax logged no finished training episode"
     assert max(float(m["episode/violation"]) for m in episodes) == 0.0

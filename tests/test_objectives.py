@@ -138,6 +138,8 @@ def test_upper_tail_mean_is_the_mean_of_the_largest_share():
     assert float(dro.upper_tail_mean(values, 0.5)) == 4.0  # (5 + 3) / 2
     assert float(dro.upper_tail_mean(values, 0.3)) == 4.0  # ceil(1.2) = 2 values
     assert float(dro.upper_tail_mean(values, 0.01)) == 5.0  # at least one: the max
+    # 0.07 * 100 rounds to 7.000000000000001: still 7 values, not 8.
+    assert float(dro.upper_tail_mean(jnp.arange(100.0), 0.07)) == np.mean(np.arange(93, 100))
     for bad in (0.0, -0.5, 1.5):
         with pytest.raises(ValueError, match="share"):
             dro.upper_tail_mean(values, bad)
