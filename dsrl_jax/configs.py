@@ -28,7 +28,10 @@ SCHEMA_VERSION = 4
 
 def _from_schema_2(data: dict) -> dict:
     """Schema 3 added the quadcopters' ``cone_nappes``; before, every quad
-    barrier was the paper's double cone (2)."""
+    barrier was the paper's double cone (2). A schema-2 config stored before
+    the omega objectives existed learned omega by the return (``"return"``,
+    256 replay states unused)."""
+    data = {"omega_objective": "return", "omega_states": 256, **data}
     if data.get("env") in ("quad", "quad2") and isinstance(data.get("env_config"), dict):
         data["env_config"] = {**data["env_config"], "cone_nappes": 2}
     return data

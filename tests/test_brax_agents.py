@@ -168,3 +168,7 @@ def test_experiment_refuses_unknown_names(capsys):
     assert experiment.main(["--envs", "dubins1,mars"]) == 2
     assert "unknown env" in capsys.readouterr().err
     assert experiment.main(["--seeds", "0"]) == 2
+
+
+def test_the_committed_brax_table_is_current():
+    assert experiment.main(["--check"]) == 0

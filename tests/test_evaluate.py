@@ -165,6 +165,23 @@ def test_a_stored_config_matches_only_its_own_schema_and_fields():
     assert compare.saved_form({**d1, "env": "cartpole"}) is None
 
 
+def test_older_schemas_migrate_to_what_their_fields_meant():
+    """A schema-2 config (before cone_nappes, the omega objectives and CVaR)
+    reads as the double cone, the return objective and the plain mean; a
+    schema-3 one as the plain mean."""
+    from dsrl_jax.experiment import compare
+
+    now = compare.same_form(configs.get("quad"))
+    v3 = {k: v for k, v in now.items() if k != "omega_cvar"} | {"schema": 3}
+    assert compare.saved_form(v3) == now
+    v2 = {k: v for k, v in v3.items() if k not in ("omega_objective", "omega_states")}
+    v2 = v2 | {"schema": 2, "env_config": {k: v for k, v in now["env_config"].items()
+                                           if k != "cone_nappes"}}
+    migrated = configs.Config.from_dict(v2)
+    assert migrated.omega_objective == "return" and migrated.omega_cvar == 1.0
+    assert migrated.env_config.cone_nappes == 2
+
+
 def test_machine_line_names_the_vector_extension():
     """Reports record the CPU's vector width: XLA's CPU rounding follows it."""
     from dsrl_jax.experiment import machine

@@ -138,14 +138,16 @@ def test_upper_tail_mean_is_the_mean_of_the_largest_share():
     assert float(dro.upper_tail_mean(values, 0.5)) == 4.0  # (5 + 3) / 2
     assert float(dro.upper_tail_mean(values, 0.3)) == 4.0  # ceil(1.2) = 2 values
     assert float(dro.upper_tail_mean(values, 0.01)) == 5.0  # at least one: the max
-    # 0.07 * 100 rounds to 7.000000000000001: still 7 values, not 8.
-    assert float(dro.upper_tail_mean(jnp.arange(100.0), 0.07)) == np.mean(np.arange(93, 100))
+    # 0.07 * 100 is 7.000000000000001 in floating point: still 7 values (mean 96),
+    # not 8 (95.5); the float32 mean of seven O(100) integers is within a few ulp.
+    assert float(dro.upper_tail_mean(jnp.arange(100.0), 0.07)) == pytest.approx(96.0, abs=1e-3)
     for bad in (0.0, -0.5, 1.5):
         with pytest.raises(ValueError, match="share"):
             dro.upper_tail_mean(values, bad)
 
 
-@pytest.mark.parametrize("name", ["dubins1", "quad"])
+# The selection does not depend on the system; the envelope test above covers all four.
+@pytest.mark.parametrize("name", ["quad"])
 def test_slack_cvar_is_the_mean_over_the_most_corrected_states(name):
     """CVaR_beta of the slack: its value and omega-gradient are those of the
     plain slack over the ceil(beta n) states with the largest correction,
