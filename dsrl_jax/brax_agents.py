@@ -27,7 +27,7 @@ with contextlib.redirect_stdout(io.StringIO()):  # brax's optional backends, as 
     from brax.envs.wrappers.training import EpisodeWrapper, VmapWrapper
 
 from dsrl_jax.configs import Config  # noqa: E402
-from dsrl_jax.envs.base import ControlAffineEnv, State, Wrapper  # noqa: E402
+from dsrl_jax.envs.base import State, Wrapper, plant_of  # noqa: E402
 from dsrl_jax.policy import LoadedPolicy, action_bounds  # noqa: E402
 
 
@@ -44,9 +44,7 @@ class UnitActionWrapper(Wrapper):
 
     def __init__(self, env):
         super().__init__(env)
-        base = env.unwrapped if hasattr(env, "unwrapped") else env
-        if not isinstance(base, ControlAffineEnv):
-            raise TypeError(f"UnitActionWrapper needs a dsrl_jax env, got {type(base).__name__}")
+        base = plant_of(env, "UnitActionWrapper")
         self._low = np.asarray(base.config.action_low, np.float32)
         self._high = np.asarray(base.config.action_high, np.float32)
 

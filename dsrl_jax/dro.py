@@ -35,7 +35,8 @@ from dsrl_jax.learner.networks import make_networks
 from dsrl_jax.policy import make_actor
 
 __all__ = ["OBJECTIVES", "WorstCase", "ascent_step", "critic_loss", "make_worst_case",
-           "project_ball", "return_loss", "sample_in_ball", "slack_loss", "upper_tail_mean"]
+           "project_ball", "return_loss", "sample_in_ball", "slack_loss", "tail_count",
+           "upper_tail_mean"]
 
 
 def ascent_step(omega, grad, center, rho, lr, normalize: bool = True):
@@ -64,14 +65,19 @@ def return_loss(env, actor, shield_params, gamma, omega, x0s, omega0s, horizon=N
     return jnp.mean(jax.vmap(one)(x0s, omega0s))
 
 
-def upper_tail_mean(values: jax.Array, share: float = 1.0) -> jax.Array:
-    """CVaR_share of ``values`` (one axis): the mean of the largest
-    ``ceil(share * len)`` of them (at least one); ``share = 1`` is the mean.
-    ``share`` is static: it fixes how many values are kept."""
+def tail_count(size: int, share: float) -> int:
+    """How many of ``size`` values CVaR_share keeps: ``ceil(share * size)``, at least one."""
     if not 0.0 < share <= 1.0:
         raise ValueError(f"share must be in (0, 1], got {share}")
     # Rounded first: 0.07 * 100 is 7.000000000000001 in floating point, not 8 states.
-    count = max(1, math.ceil(round(share * values.shape[0], 9)))
+    return max(1, math.ceil(round(share * size, 9)))
+
+
+def upper_tail_mean(values: jax.Array, share: float = 1.0) -> jax.Array:
+    """CVaR_share of ``values`` (one axis): the mean of the largest
+    ``tail_count(len, share)`` of them; ``share = 1`` is the mean.
+    ``share`` is static: it fixes how many values are kept."""
+    count = tail_count(values.shape[0], share)
     if count == values.shape[0]:
         return jnp.mean(values)
     return jnp.mean(jax.lax.top_k(values, count)[0])

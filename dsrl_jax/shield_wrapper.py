@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 
 from dsrl_jax import shield
-from dsrl_jax.envs.base import ControlAffineEnv, State, Wrapper  # brax's, imported quietly
+from dsrl_jax.envs.base import State, Wrapper, plant_of  # brax's, imported quietly
 
 METRICS = ("shield_intervention", "shield_correction", "shield_infeasible")
 # A correction below this many eps of the action's scale is rounding, not a move.
@@ -50,9 +50,7 @@ class ShieldWrapper(Wrapper):
 
     def __init__(self, env, mode: str = "nominal", omega=None, kappa=None, rho=None):
         super().__init__(env)
-        base = env.unwrapped if hasattr(env, "unwrapped") else env
-        if not isinstance(base, ControlAffineEnv):
-            raise TypeError(f"ShieldWrapper needs a dsrl_jax env, got {type(base).__name__}")
+        base = plant_of(env, "ShieldWrapper")
         if mode == "dsrl" and omega is None:
             raise ValueError("mode 'dsrl' shields for a learned omega: pass omega=")
         self._plant = base

@@ -46,7 +46,7 @@ from brax.training.agents.sac import train as sac  # noqa: E402
 
 from dsrl_jax.experiment import machine, xla_cache
 from experiments.common import COMMITTED, write_result
-from experiments.make_table import headline_shift, training_safety
+from experiments.make_table import headline_shift, replace_block, training_safety
 
 ENVS = ("dubins1", "quad")
 AGENTS = ("ppo", "sac")
@@ -212,14 +212,6 @@ def table(data: dict) -> str:
             + "\n".join(lines) + "\n")
 
 
-def fill(text: str, body: str) -> str:
-    if START not in text or END not in text:
-        raise ValueError(f"{DOC} has no {START} ... {END} block")
-    head, rest = text.split(START, 1)
-    _, tail = rest.split(END, 1)
-    return f"{head}{START}\n{body}{END}{tail}"
-
-
 def _names(text: str, valid: tuple[str, ...], what: str) -> tuple[str, ...]:
     names = tuple(n for n in text.split(",") if n)
     bad = [n for n in names if n not in valid]
@@ -252,7 +244,7 @@ def main(argv=None) -> int:
             print(f"error: {committed} is missing: run python -m experiments.brax_agents",
                   file=sys.stderr)
             return 2
-        new = fill(DOC.read_text(), table(json.loads(committed.read_text())))
+        new = replace_block(DOC.read_text(), table(json.loads(committed.read_text())), START, END)
         if args.check:
             if new != DOC.read_text():
                 print(f"stale brax table in {DOC}: run python -m experiments.brax_agents "
@@ -274,7 +266,7 @@ def main(argv=None) -> int:
             for shield in shields:
                 data["runs"].append(measure(name, agent, shield, args.seeds))
                 write_result("brax_agents", data)  # nothing lost if a later one fails
-    DOC.write_text(fill(DOC.read_text(), table(data)))
+    DOC.write_text(replace_block(DOC.read_text(), table(data), START, END))
     print(f"wrote {committed} and the table in {DOC}")
     return 0
 

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from pathlib import Path
 
@@ -54,8 +53,7 @@ def _envelope(config, env, learner, batch, omega):
         return -2.0 * info.multipliers @ jax.jacobian(row)(omega), jnp.sum(jnp.square(u_r - u))
 
     directions, slacks = jax.vmap(one)(batch.x, batch.obs)
-    count = max(1, math.ceil(round(config.omega_cvar * slacks.shape[0], 9)))  # as dro's
-    kept = jax.lax.top_k(slacks, count)[1]
+    kept = jax.lax.top_k(slacks, dro.tail_count(slacks.shape[0], config.omega_cvar))[1]
     return jnp.mean(directions[kept], axis=0)
 
 

@@ -353,3 +353,12 @@ class ControlAffineEnv(Env, abc.ABC):
             "goal_distance": self.goal_distance(x),
             "violation": (h_min < 0).astype(x.dtype),
         }
+
+
+def plant_of(env, wrapper: str) -> ControlAffineEnv:
+    """The dsrl_jax env under ``env`` (itself, or what brax wrappers wrap);
+    a TypeError naming ``wrapper`` for any other env."""
+    base = env.unwrapped if hasattr(env, "unwrapped") else env
+    if not isinstance(base, ControlAffineEnv):
+        raise TypeError(f"{wrapper} needs a dsrl_jax env, got {type(base).__name__}")
+    return base
