@@ -49,12 +49,10 @@ def finite(tree):
     return all(bool(np.all(np.isfinite(np.asarray(x)))) for x in jax.tree.leaves(tree))
 
 
-# brax compiles each trainer per env (~30-50 s here): PPO on every env and SAC
-# on one keep `make test` in its budget; SAC on the others runs in the slow suite.
-# PPO on dubins1 is the shielded training below (the registry's env, wrapped).
-CASES = ([("ppo", name) for name in envs.names() if name != "dubins1"] + [("sac", "dubins1")]
-         + [pytest.param("sac", name, marks=pytest.mark.slow)
-            for name in envs.names() if name != "dubins1"])
+# Every env runs under both trainers. PPO on dubins1 is the shielded training
+# below (the registry's env, wrapped), so it is not repeated here.
+CASES = ([("ppo", name) for name in envs.names() if name != "dubins1"]
+         + [("sac", name) for name in envs.names()])
 
 
 @pytest.mark.parametrize("trainer, name", CASES)
