@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from dsrl_jax import configs, dro, evaluate
-from dsrl_jax.experiment import cli, compare, runner, xla_cache
+from dsrl_jax.experiment import cli, compare, machine, runner, xla_cache
 
 # A run folder's life cycle does not depend on the env: the probe's one-
 # dimensional plant is the quickest to compile.
@@ -266,10 +266,14 @@ def test_a_second_cli_run_loads_its_compiled_chunk_from_the_cache(tmp_path):
 
 
 def test_the_cache_is_off_or_left_to_jax_when_asked(tmp_path):
-    assert xla_cache.enable({}) is None  # opt-in
+    # On by default, in the user's cache folder, one subfolder per CPU.
+    want = tmp_path / "dsrl_jax" / "xla" / machine.cpu_key()
+    assert xla_cache.default_folder({"XDG_CACHE_HOME": str(tmp_path)}) == want
+    assert xla_cache.default_folder({}).parts[-4:-1] == (".cache", "dsrl_jax", "xla")
     assert xla_cache.enable({xla_cache.ENV_VAR: "off"}) is None
     theirs = str(tmp_path / "theirs")
     assert str(xla_cache.enable({"JAX_COMPILATION_CACHE_DIR": theirs})) == theirs
     blocker = tmp_path / "file"
     blocker.write_text("")
     assert xla_cache.enable({xla_cache.ENV_VAR: str(blocker / "sub")}) is None
+    assert xla_cache.enable({"XDG_CACHE_HOME": str(blocker)}) is None  # unwritable default

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import os
 import platform
 from pathlib import Path
@@ -22,11 +23,10 @@ def vector_extension(flags: set[str]) -> str | None:
     return None
 
 
-def describe() -> str:
-    """``"<CPU model> (<vector ext>), <n> cores, Python <v>, jax <v> (<backend>)"``."""
-    cpu = platform.processor() or platform.machine() or "unknown CPU"
+def _cpuinfo() -> tuple[str | None, set[str]]:
+    """The first processor's model name and feature flags (None, {} off Linux)."""
     model, flags = None, set()
-    try:  # the first processor's entry
+    try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
             if line.startswith("model name") and model is None:
                 model = line.split(":", 1)[1].strip()
@@ -35,6 +35,22 @@ def describe() -> str:
                 break
     except OSError:
         pass
+    return model, flags
+
+
+def cpu_key() -> str:
+    """A short name for this processor's model and feature flags: XLA compiles
+    CPU code for the features it finds, so executables are only shared
+    between hosts with the same key."""
+    model, flags = _cpuinfo()
+    text = f"{model or platform.machine()}|{' '.join(sorted(flags))}"
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def describe() -> str:
+    """``"<CPU model> (<vector ext>), <n> cores, Python <v>, jax <v> (<backend>)"``."""
+    cpu = platform.processor() or platform.machine() or "unknown CPU"
+    model, flags = _cpuinfo()
     cpu = model or cpu
     ext = vector_extension(flags)
     cpu = f"{cpu} ({ext})" if ext else cpu

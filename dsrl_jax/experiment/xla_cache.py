@@ -6,14 +6,17 @@ keyed by the program, the compile options and the jax/jaxlib versions, so a
 second run of the same program loads it instead of compiling; the executable
 is the same, and so are the numbers.
 
-It is opt-in: ``$DSRL_JAX_CACHE=DIR`` turns it on for the command line (the
-library never changes JAX's global configuration); unset or ``off``, nothing
-is cached. A cache JAX was already given through its own
-``JAX_COMPILATION_CACHE_DIR`` is left as it is. Give each machine its own
-folder: XLA's CPU executables are compiled for the host's instruction set,
-and jax 0.9's loader only warns (on stderr, a long line per executable, even
-on the machine that wrote them) when the features differ, so an executable
-from another CPU in a shared home folder can die with SIGILL.
+The command line uses it unless told not to (the library never changes
+JAX's global configuration): in ``$DSRL_JAX_CACHE`` if that names a folder,
+off if it is ``off``, and otherwise in the user's cache folder
+(``$XDG_CACHE_HOME`` or ``~/.cache``) under ``dsrl_jax/xla/<cpu key>``. A
+cache JAX was already given through its own ``JAX_COMPILATION_CACHE_DIR`` is
+left as it is. The default folder is one per processor model and feature
+set (`machine.cpu_key`): XLA's CPU executables are compiled for the host's
+instruction set, and jax 0.9's loader only warns (on stderr, a long line per
+executable) when the features differ, so an executable from another CPU in a
+shared home folder can die with SIGILL. A folder named in
+``$DSRL_JAX_CACHE`` should be one per machine for the same reason.
 """
 
 from __future__ import annotations
@@ -23,9 +26,17 @@ from pathlib import Path
 
 import jax
 
+from dsrl_jax.experiment import machine
+
 ENV_VAR = "DSRL_JAX_CACHE"
 # Oldest entries are evicted beyond this size (a default chunk is ~1 MB).
 MAX_BYTES = 2 * 2**30
+
+
+def default_folder(env=os.environ) -> Path:
+    """The cache folder used when ``$DSRL_JAX_CACHE`` is unset."""
+    base = Path(env["XDG_CACHE_HOME"]) if env.get("XDG_CACHE_HOME") else Path.home() / ".cache"
+    return base / "dsrl_jax" / "xla" / machine.cpu_key()
 
 
 def enable(env=os.environ) -> Path | None:
@@ -34,9 +45,9 @@ def enable(env=os.environ) -> Path | None:
     if env.get("JAX_COMPILATION_CACHE_DIR"):
         return Path(env["JAX_COMPILATION_CACHE_DIR"])
     value = env.get(ENV_VAR, "")
-    if not value or value.lower() == "off":
+    if value.lower() == "off":
         return None
-    folder = Path(value)
+    folder = Path(value) if value else default_folder(env)
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError:  # an unwritable home: run without the cache
