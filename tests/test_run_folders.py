@@ -61,10 +61,11 @@ def test_two_trainings_on_one_folder_one_is_refused(finished, tmp_path):
 
 
 def test_a_signal_during_the_first_compile_exits_143_with_a_way_on(tmp_path):
-    """SIGTERM while the first chunk compiles (seconds after run.json is
-    written; the tiny run's compile takes longer): exit 143, never a crash in
-    the interpreter's teardown (-11), one line saying how to go on, and the
-    folder it names resumes."""
+    """SIGTERM while the first chunk is traced and compiled (half a second
+    after run.json is written, which comes before the chunk is traced; tracing
+    and compiling even the tiny chunk take a few seconds, at any XLA level):
+    exit 143, never a crash in the interpreter's teardown (-11), one line
+    saying how to go on, and the folder it names resumes."""
     out = tmp_path / "early"
     cmd = [sys.executable, "-m", "dsrl_jax", "train", "--out", str(out), *TINY]
     # A cache of its own: the chunk is compiled, never loaded from another test's run.
@@ -74,7 +75,7 @@ def test_a_signal_during_the_first_compile_exits_143_with_a_way_on(tmp_path):
     deadline = time.monotonic() + 300
     while not (out / "run.json").exists() and time.monotonic() < deadline:
         time.sleep(0.05)
-    time.sleep(3.0)
+    time.sleep(0.5)
     proc.send_signal(signal.SIGTERM)
     rc = proc.wait(timeout=300)
     stdout = proc.stdout.read()
