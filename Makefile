@@ -6,9 +6,11 @@ COMPARE_JOBS ?= 2
 SHIELD ?= dsrl
 EPISODES ?=
 OUT ?=
+GRID ?=
 
 EPISODES_ARG = $(if $(EPISODES),--episodes $(EPISODES),)
 OUT_ARG = $(if $(OUT),--out $(OUT),)
+GRID_ARG = $(if $(GRID),--grid $(GRID),)
 
 .PHONY: install test test-slow lint bench bench-qp bench-train train sweep compare evaluate reproduce
 
@@ -37,7 +39,7 @@ train:
 	$(PY) -m dsrl_jax train --env $(ENV) --shield $(SHIELD) --seeds $(SEEDS) $(EPISODES_ARG) $(OUT_ARG)
 
 sweep:
-	$(PY) -m dsrl_jax sweep --env $(ENV) --shield $(SHIELD) --seeds $(SEEDS) $(EPISODES_ARG) $(OUT_ARG)
+	$(PY) -m dsrl_jax sweep --env $(ENV) --shield $(SHIELD) --seeds $(SEEDS) $(EPISODES_ARG) $(OUT_ARG) $(GRID_ARG)
 
 bench: bench-qp bench-train
 

@@ -3,11 +3,14 @@ and proj), owned here as an optax-style pair of pure functions.
 
 ``make_worst_case(config, env) -> WorstCase(init, update)``:
 
-- ``init(key) -> omega``: Algorithm 1's random start inside the ball (the
-  prior mean when omega is not learned);
-- ``update(omega, learner_state, buffer, key) -> (omega, loss)``: the
-  episode's projected gradient ascent on an objective, each step
+- ``init(key, hyper=None) -> omega``: Algorithm 1's random start inside the
+  ball (the prior mean when omega is not learned);
+- ``update(omega, learner_state, buffer, key, hyper=None) -> (omega, loss)``:
+  the episode's projected gradient ascent on an objective, each step
   ``w <- Proj_B(w + alpha g / ||g||)`` (eq. GAupdate, normalised).
+
+``hyper`` (a ``dsrl_jax.hyper.Hyper``) gives the radius, the gains and the
+step as traced values; None takes the config's.
 
 An objective is a function ``(omega, context) -> loss`` of ``OBJECTIVES``,
 chosen by ``config.omega_objective``: ``return`` is the paper's eq. loss over
@@ -28,6 +31,7 @@ import jax
 import jax.numpy as jnp
 
 from dsrl_jax import ball, rollout
+from dsrl_jax import hyper as hyper_lib
 from dsrl_jax import shield as shield_lib
 from dsrl_jax.ball import project_ball, sample_in_ball
 from dsrl_jax.buffer import buffer_sample
@@ -129,11 +133,13 @@ def critic_loss(env, actor, q_value, shield_params, omega, xs, obs):
 
 
 class Context(NamedTuple):
-    """What an objective may read: the run's config and env, the learner's
-    state, the replay buffer and a PRNG key."""
+    """What an objective may read: the run's config and env, the shield (with
+    the run's traced gains and radius), the learner's state, the replay
+    buffer and a PRNG key."""
 
     config: object
     env: object
+    shield_params: object
     learner: object
     buffer: object
     key: jax.Array
@@ -146,7 +152,7 @@ def _return_objective(omega, ctx: Context):
     x0s = jax.vmap(ctx.env.sample_initial_state)(jax.random.split(k_x, cfg.omega_samples))
     omega0s = buffer_sample(ctx.buffer, k_w, cfg.omega_samples).omega0
     actor = make_actor(cfg, ctx.learner.actor_params)
-    return return_loss(ctx.env, actor, cfg.shield_params, cfg.ddpg.gamma, omega, x0s, omega0s)
+    return return_loss(ctx.env, actor, ctx.shield_params, cfg.ddpg.gamma, omega, x0s, omega0s)
 
 
 def _slack_objective(omega, ctx: Context):
@@ -154,7 +160,7 @@ def _slack_objective(omega, ctx: Context):
     cfg = ctx.config
     batch = buffer_sample(ctx.buffer, ctx.key, cfg.omega_states)
     actor = make_actor(cfg, ctx.learner.actor_params)
-    return slack_loss(ctx.env, actor, cfg.shield_params, omega, batch.x, batch.obs,
+    return slack_loss(ctx.env, actor, ctx.shield_params, omega, batch.x, batch.obs,
                       cfg.omega_cvar)
 
 
@@ -170,7 +176,8 @@ def _critic_objective(omega, ctx: Context):
         return jnp.min(critic.apply(learner.critic_params, obs, u))
 
     actor = make_actor(cfg, learner.actor_params)
-    return critic_loss(ctx.env, actor, q_value, cfg.shield_params, omega, batch.x, batch.obs)
+    return critic_loss(ctx.env, actor, q_value, ctx.shield_params, omega, batch.x,
+                       batch.obs)
 
 
 OBJECTIVES = {"return": _return_objective, "slack": _slack_objective,
@@ -180,34 +187,39 @@ OBJECTIVES = {"return": _return_objective, "slack": _slack_objective,
 class WorstCase(NamedTuple):
     """The optax-style pair of pure functions that owns omega."""
 
-    init: callable  # key -> omega
-    update: callable  # (omega, learner, buffer, key) -> (omega, last loss)
+    init: callable  # (key, hyper=None) -> omega
+    update: callable  # (omega, learner, buffer, key, hyper=None) -> (omega, last loss)
 
 
 def make_worst_case(config, env) -> WorstCase:
     """omega's ``init`` and ``update`` for ``config`` (dsrl learns it by
     ascent on ``OBJECTIVES[config.omega_objective]``; other modes, or
     ``omega_steps = 0``, keep the prior mean)."""
-    center, rho = env.disturbance_mean, config.rho
+    center = env.disturbance_mean
     learn = config.shield == "dsrl" and config.omega_steps > 0
     loss_fn = OBJECTIVES[config.omega_objective]
 
-    def init(key):
+    def hyper_of(hyper):
+        return hyper_lib.from_config(config) if hyper is None else hyper
+
+    def init(key, hyper=None):
         if not learn:
             return center
-        return sample_in_ball(key, center, rho, env.config.ambiguity_dims)
+        return sample_in_ball(key, center, hyper_of(hyper).rho, env.config.ambiguity_dims)
 
-    def update(omega, learner_state, buffer, key):
+    def update(omega, learner_state, buffer, key, hyper=None):
         if not learn:
             return omega, jnp.zeros(())
+        hyper = hyper_of(hyper)
+        rho, params = hyper.rho, hyper.shield_params(config.shield)
 
         def body(omega, k):
-            ctx = Context(config, env, learner_state, buffer, k)
+            ctx = Context(config, env, params, learner_state, buffer, k)
             loss, grad = jax.value_and_grad(loss_fn)(omega, ctx)
             # Ascent within the ambiguity set's components only; `where`, not a
             # product, so a component outside the set cannot leak a NaN in.
             grad = jnp.where(env.ambiguity_mask, grad, 0.0)
-            return ascent_step(omega, grad, center, rho, config.omega_lr,
+            return ascent_step(omega, grad, center, rho, hyper.omega_lr,
                                config.omega_normalize), loss
 
         omega, losses = jax.lax.scan(body, omega, jax.random.split(key, config.omega_steps))

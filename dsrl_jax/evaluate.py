@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dsrl_jax import rollout
+from dsrl_jax import hyper, rollout
 from dsrl_jax.policy import load_policy
 
 SHIFTS = ("nominal", "adversarial", "random", "beyond", "refined")
@@ -73,27 +73,54 @@ def _episode_metrics(env, policy_fn, omega_hat, params, x0, w):
             "return": jnp.sum(traj.rewards)}
 
 
+# Compiled evaluation functions shared by policies whose configs differ in the
+# traced hyperparameters only (``hyper.structure_key``): the points of a grid
+# sweep compile their evaluation once, their shield's gains and radius passed
+# as data. Another agent's actor (``actor_factory``) keeps its own.
+_SHARED: dict = {}
+
+
+def _shared(policy, name, build):
+    """The compiled function ``name`` of the policy's structure, built once."""
+    if policy._actor_factory is not None:
+        cache = policy.__dict__.setdefault("_eval_compiled", {})
+    else:
+        cache = _SHARED.setdefault(hyper.structure_key(policy.config), {})
+    if name not in cache:
+        cache[name] = build()
+    return cache[name]
+
+
+def _bound(policy, name, build):
+    """The shared function of ``name`` with this policy's shield params bound
+    (cached on the policy, so one policy gets one function object)."""
+    own = policy.__dict__.setdefault("_eval_episode_fns", {})
+    if name not in own:
+        fn, params = _shared(policy, name, build), policy.shield_params
+        own[name] = lambda actor_params, omega_hat, *args: fn(actor_params, omega_hat, params,
+                                                              *args)
+    return own[name]
+
+
 def _episode_fn(policy, metrics=_episode_metrics):
-    """A jitted ``(actor_params, omega_hat, shifts, keys) -> metrics``, cached per
-    policy and metrics function.
+    """A jitted ``(actor_params, omega_hat, shifts, keys) -> metrics`` for the
+    policy's shield, cached per policy and metrics function.
 
     ``metrics(env, policy_fn, omega_hat, params, x0, w)`` measures one episode
     from its initial state and disturbance (default: violation, min h, success
     and return); the episodes are those of the evaluation for the same keys.
     """
-    cache = policy.__dict__.setdefault("_eval_episode_fns", {})
-    if metrics in cache:
-        return cache[metrics]
-    env = policy.env
+    env, make = policy.env, policy.make_actor
 
-    def one(actor_params, omega_hat, shift, k):
-        s0 = env.reset(k)
-        return metrics(env, policy.make_actor(actor_params), omega_hat,
-                       policy.shield_params,
-                       s0.pipeline_state, s0.info["disturbance"] + shift)
+    def build():
+        def one(actor_params, omega_hat, params, shift, k):
+            s0 = env.reset(k)
+            return metrics(env, make(actor_params), omega_hat, params,
+                           s0.pipeline_state, s0.info["disturbance"] + shift)
 
-    cache[metrics] = fn = jax.jit(jax.vmap(one, in_axes=(None, None, 0, 0)))
-    return fn
+        return jax.jit(jax.vmap(one, in_axes=(None, None, None, 0, 0)))
+
+    return _bound(policy, metrics, build)
 
 
 def _rollouts(policy, seed: int, shifts: jax.Array, keys: jax.Array):
@@ -107,25 +134,22 @@ def soft_min(h: jax.Array, temperature: float = SOFTMIN_TEMPERATURE) -> jax.Arra
 
 
 def _refine_fn(policy):
-    """A jitted ``(actor_params, omega_hat, start, keys, mask) -> best shift``,
-    cached per policy: projected gradient descent of the mean over episodes of
-    ``soft_min`` of the barriers, over the shift on the sphere of ``|start|``."""
-    cache = policy.__dict__.setdefault("_eval_episode_fns", {})
-    if "refine" in cache:
-        return cache["refine"]
-    env = policy.env
+    """A jitted ``(actor_params, omega_hat, start, keys, mask) -> best shift``
+    for the policy's shield, cached per policy: projected gradient descent of
+    the mean over episodes of ``soft_min`` of the barriers, over the shift on
+    the sphere of ``|start|``."""
+    env, make = policy.env, policy.make_actor
 
-    def objective(shift, actor_params, omega_hat, keys):
-        def one(k):
-            s0 = env.reset(k)
-            traj = rollout.rollout(env, policy.make_actor(actor_params),
-                                   s0.pipeline_state, s0.info["disturbance"] + shift,
-                                   omega_hat, policy.shield_params)
-            return soft_min(traj.barriers)
+    def refine(actor_params, omega_hat, params, start, keys, mask):
+        def objective(shift, actor_params, omega_hat, keys):
+            def one(k):
+                s0 = env.reset(k)
+                traj = rollout.rollout(env, make(actor_params), s0.pipeline_state,
+                                       s0.info["disturbance"] + shift, omega_hat, params)
+                return soft_min(traj.barriers)
 
-        return jnp.mean(jax.vmap(one)(keys))
+            return jnp.mean(jax.vmap(one)(keys))
 
-    def refine(actor_params, omega_hat, start, keys, mask):
         size = jnp.linalg.norm(start)
 
         def body(carry, step_size):
@@ -148,8 +172,7 @@ def _refine_fn(policy):
         last_value = objective(last, actor_params, omega_hat, keys)
         return jnp.where(last_value < best_value, last, best)
 
-    cache["refine"] = fn = jax.jit(refine)
-    return fn
+    return _bound(policy, "refine", lambda: jax.jit(refine))
 
 
 def refine_shift(policy, seed: int, start: jax.Array, keys: jax.Array) -> jax.Array:

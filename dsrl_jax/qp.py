@@ -271,7 +271,18 @@ def solve(u_ref: jax.Array, A: jax.Array, b: jax.Array, lo: jax.Array,
     if not jnp.issubdtype(dt, jnp.floating):
         dt = jnp.result_type(float)
     u_ref, A, b, lo, hi = (jnp.asarray(x, dt) for x in (u_ref, A, b, lo, hi))
-    k, _ = _check(u_ref, A, b, lo, hi)
+    _check(u_ref, A, b, lo, hi)
+    return _solve(u_ref, A, b, lo, hi)
+
+
+# One trace per argument shape and dtype: a training episode calls the shield
+# in several places (the step, both losses, the evaluation, the ascent) with
+# the same per-instance shapes, and jit's trace cache (and the cached batching
+# and JVP rules of the traced program) shares one jaxpr between them.
+@jax.jit
+def _solve(u_ref, A, b, lo, hi):
+    dt = u_ref.dtype
+    k = A.shape[0]
     sg = jax.lax.stop_gradient
     fin = jnp.isfinite
     coord_ok = fin(lo) & fin(hi) & (lo <= hi)

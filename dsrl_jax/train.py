@@ -18,6 +18,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from dsrl_jax import dro, rollout
+from dsrl_jax import hyper as hyper_lib
 from dsrl_jax import shield as shield_lib
 from dsrl_jax.buffer import BufferState, Transition, buffer_add, buffer_init, buffer_sample
 from dsrl_jax.configs import Config
@@ -35,18 +36,21 @@ class TrainState:
         omega: the disturbance the shield accounts for: the learned worst
             case (``dsrl``) or the prior mean (other modes).
         key: PRNG key, split once per episode.
+        hyper: the run's traced hyperparameters (ρ, κ, learning rates, the
+            ascent step): data, so a vmap over them trains a grid at once.
     """
 
     learner: ddpg.DDPGState
     buffer: BufferState
     omega: jax.Array
     key: jax.Array
+    hyper: hyper_lib.Hyper
 
 
 class TrainFns(NamedTuple):
     """The pure pieces of a run; ``train`` composes them."""
 
-    init: callable  # key -> TrainState
+    init: callable  # (key, hyper=None) -> TrainState; None: the config's values
     run_chunk: callable  # (state, first_episode, num_episodes) -> (state, metrics)
     env: object
     shield_params: shield_lib.ShieldParams
@@ -65,23 +69,24 @@ def make_train_fns(config: Config) -> TrainFns:
     horizon, m = env.horizon, env.action_size
     lo, hi = env.action_low, env.action_high
     center = env.disturbance_mean
-    params = config.shield_params
     worst_case = dro.make_worst_case(config, env)
 
-    def init(key: jax.Array) -> TrainState:
+    def init(key: jax.Array, hyper: hyper_lib.Hyper | None = None) -> TrainState:
+        hyper = hyper_lib.from_config(config) if hyper is None else hyper
         k_learner, k_omega, k_run = jax.random.split(key, 3)
         state = ddpg.ddpg_init(k_learner, dcfg, env.observation_size, lo, hi)
         buffer = buffer_init(_example_transition(env), config.buffer_capacity)
         # Algorithm 1: a random omega in the ball (dsrl); the prior mean otherwise.
-        return TrainState(state, buffer, worst_case.init(k_omega), k_run)
+        return TrainState(state, buffer, worst_case.init(k_omega, hyper), k_run, hyper)
 
     def actor_of(state):
         return make_actor(config, state.actor_params)
 
-    def update(learner_state, buffer, key, shield_fn):
+    def update(learner_state, buffer, key, shield_fn, hyper):
         k_sample, k_update = jax.random.split(key)
         batch = buffer_sample(buffer, k_sample, dcfg.batch_size)
-        return ddpg.ddpg_update(learner_state, batch, k_update, dcfg, shield_fn)
+        return ddpg.ddpg_update(learner_state, batch, k_update, dcfg, shield_fn,
+                                learning_rates=(hyper.actor_lr, hyper.critic_lr))
 
     metric_shape = None  # filled lazily: the update's metric structure
 
@@ -90,14 +95,16 @@ def make_train_fns(config: Config) -> TrainFns:
         key, k_reset, k_steps, k_eval, k_omega = jax.random.split(state.key, 5)
         env_state = env.reset(k_reset)
         omega0 = env_state.info["disturbance"]
-        omega_hat = state.omega
+        omega_hat, hyper = state.omega, state.hyper
+        params = hyper.shield_params(config.shield)
         shield_fn = shield_lib.make_shield_fn(env, omega_hat, params)
         if metric_shape is None:
             metric_shape = jax.eval_shape(
-                lambda l, b, k: update(l, b, k, shield_fn), state.learner, state.buffer, key)[1]
+                lambda l, b, k: update(l, b, k, shield_fn, hyper), state.learner, state.buffer,
+                key)[1]
 
         def do_update(learner_state, buffer, k):
-            return update(learner_state, buffer, k, shield_fn)
+            return update(learner_state, buffer, k, shield_fn, hyper)
 
         def skip(learner_state, buffer, k):
             zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), metric_shape)
@@ -143,7 +150,8 @@ def make_train_fns(config: Config) -> TrainFns:
 
         ev = jax.vmap(evaluate)(jax.random.split(k_eval, config.eval_episodes))
 
-        omega, omega_loss_value = worst_case.update(omega_hat, learner_state, buffer, k_omega)
+        omega, omega_loss_value = worst_case.update(omega_hat, learner_state, buffer, k_omega,
+                                                    hyper)
 
         updated = steps["updated"]
         finite = jnp.all(jnp.where(updated, steps["finite"], True))
@@ -167,24 +175,27 @@ def make_train_fns(config: Config) -> TrainFns:
             "omega": omega,
             "finite": finite,
         }
-        return TrainState(learner_state, buffer, omega, key), metrics
+        return TrainState(learner_state, buffer, omega, key, hyper), metrics
 
     def run_chunk(state: TrainState, first_episode, num_episodes: int):
         indices = first_episode + jnp.arange(num_episodes)
         return jax.lax.scan(episode, state, indices)
 
-    return TrainFns(init, run_chunk, env, params)
+    return TrainFns(init, run_chunk, env, config.shield_params)
 
 
 def make_train(config: Config):
-    """``train(key) -> (final TrainState, per-episode metrics)`` for one seed.
+    """``train(key, hyper=None) -> (final TrainState, per-episode metrics)`` for
+    one seed.
 
     Pure and jit/vmap-able: ``jax.jit(jax.vmap(make_train(cfg)))(keys)`` runs
-    a seed sweep, each seed an independent learner.
+    a seed sweep, each seed an independent learner; ``hyper`` (a
+    ``hyper.Hyper``, None: the config's values) vmapped beside the keys runs
+    a hyperparameter grid in the same compiled program.
     """
     fns = make_train_fns(config)
 
-    def train(key: jax.Array):
-        return fns.run_chunk(fns.init(key), 0, config.episodes)
+    def train(key: jax.Array, hyper: hyper_lib.Hyper | None = None):
+        return fns.run_chunk(fns.init(key, hyper), 0, config.episodes)
 
     return train

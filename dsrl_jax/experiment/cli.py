@@ -13,8 +13,8 @@ import sys
 import time
 from pathlib import Path
 
-from dsrl_jax import configs, envs, evaluate
-from dsrl_jax.experiment import compare, interrupts, runner, xla_cache
+from dsrl_jax import configs, envs, evaluate, hyper
+from dsrl_jax.experiment import compare, grid, interrupts, runner, xla_cache
 from dsrl_jax.policy import PolicyFileError
 from dsrl_jax.shield import MODES
 
@@ -105,6 +105,60 @@ def _train(args) -> int:
     return 0
 
 
+def _sweep(args) -> int:
+    grid_resume = bool(args.resume) and (Path(args.resume) / grid.GRID_FILE).exists()
+    if args.grid is None and not grid_resume:
+        if args.shifts is not None or args.eval_episodes is not None:
+            raise UsageError("--shifts and --eval-episodes apply to a --grid sweep only")
+        return _train(args)  # a seed sweep: train with more seeds
+    shifts = tuple(s for s in (args.shifts or ",".join(grid.DEFAULT_SHIFTS)).split(",") if s)
+    bad = [s for s in shifts if s not in evaluate.SHIFTS]
+    if bad or not shifts:
+        raise UsageError(f"unknown --shifts {','.join(bad) or repr(args.shifts)}; valid: "
+                         f"{', '.join(evaluate.SHIFTS)}")
+    eval_episodes = 32 if args.eval_episodes is None else args.eval_episodes
+    if eval_episodes < 1:
+        raise UsageError(f"--eval-episodes must be >= 1, got {eval_episodes}")
+    if grid_resume:
+        given = [flag for flag, value in (
+            ("--grid", args.grid), ("--set", args.set or None), ("--shield", args.shield),
+            ("--episodes", args.episodes), ("--env", args.env), ("--seeds", args.seeds),
+            ("--seed", args.seed), ("--out", args.out), ("--force", args.force or None))
+            if value is not None]
+        if given:
+            raise UsageError(f"--resume continues a sweep with its saved grid.json and "
+                             f"config; {', '.join(given)} cannot change it")
+        config, values, out = None, None, Path(args.resume)
+    else:
+        if args.episodes is not None and args.episodes < 1:
+            raise UsageError(f"--episodes must be >= 1, got {args.episodes}")
+        config = build_config(args.env or DEFAULT_ENV, args.shield or DEFAULT_SHIELD,
+                              args.episodes, args.set)
+        try:
+            values = grid.parse(args.grid or [])
+            grid.points(config, values)  # every point's config is valid before anything runs
+        except ValueError as exc:
+            raise UsageError(str(exc).splitlines()[0]) from None
+        stamp = time.strftime("%Y%m%d-%H%M%S")
+        out = Path(args.out or f"runs/{config.env}-{config.shield}-grid-{stamp}")
+    try:
+        result = grid.run(config, values, out, seeds=4 if args.seeds is None else args.seeds,
+                          base_seed=0 if args.seed is None else args.seed,
+                          resume=grid_resume, force=args.force, shifts=shifts,
+                          eval_episodes=eval_episodes, progress=not args.quiet)
+    except runner.RunError as exc:
+        raise UsageError(str(exc)) from None
+    except runner.TrainingDiverged as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt as exc:
+        return interrupts.exit_code(exc)
+    print(grid.markdown_table(result))
+    print(f"{out}: {len(result['points'])} points x {result['seeds']} seeds, "
+          f"{result['steps_per_s']:.0f} steps/s, compile {result['compile_seconds']:.1f} s")
+    return 0
+
+
 def _evaluate(args) -> int:
     shifts = evaluate.SHIFTS if args.shift == "all" else (args.shift,)
     if args.shift != "all" and args.shift not in evaluate.SHIFTS:
@@ -171,6 +225,17 @@ def parser() -> argparse.ArgumentParser:
         t.add_argument("--set", nargs="*", action="extend", default=[], metavar="FIELD=VALUE",
                        help="config overrides, e.g. ddpg.actor_lr=3e-4 env.dt=0.02")
         t.set_defaults(func=_train, default_seeds=default_seeds)
+        if name == "sweep":
+            t.add_argument("--grid", nargs="*", action="extend", default=None,
+                           metavar="NAME=V1,V2",
+                           help="train the product of these values x --seeds in one program "
+                                f"(NAME one of {', '.join(hyper.FIELDS)}; seeds default 4)")
+            t.add_argument("--shifts", default=None,
+                           help="evaluation shifts of a --grid sweep, comma-separated "
+                                f"(default {','.join(grid.DEFAULT_SHIFTS)})")
+            t.add_argument("--eval-episodes", type=int, default=None,
+                           help="evaluation episodes per seed and shift direction (default 32)")
+            t.set_defaults(func=_sweep)
     e = sub.add_parser("evaluate", help="evaluate a run folder under a distribution shift")
     e.add_argument("--run", required=True, help="run folder")
     e.add_argument("--shift", default="all", help=f"{', '.join(evaluate.SHIFTS)} or all")

@@ -221,3 +221,38 @@ def omega_path(omegas, centre, radius, title: str, out, dims=(0, 1)):
     ax.set_xlabel(f"ω component {dims[0]} (m/s)")
     ax.set_ylabel(f"ω component {dims[1]} (m/s)")
     return _finish(plt, fig, ax, title, out, "lower left")
+
+
+def sweep_figure(result: dict, out) -> Path:
+    """A grid sweep (``experiment.grid``): per swept name, violation rate (top)
+    and success rate (bottom) against its values, one line per evaluation
+    shift. Each point is the mean over seeds of one grid point; the line
+    joins the mean over the grid's other names at each value."""
+    plt = _pyplot()
+    names, shifts = list(result["grid"]), result["shifts"]
+    fig, axes = plt.subplots(2, len(names), figsize=(4.2 * len(names), 6.0), squeeze=False)
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for col, name in enumerate(names):
+        values = result["grid"][name]
+        for row, metric in enumerate(("violation_rate", "success_rate")):
+            ax = axes[row, col]
+            for i, shift in enumerate(shifts):
+                color = colors[i % len(colors)]
+                at = [[p["eval"][shift][metric]["mean"] for p in result["points"]
+                       if p["values"][name] == v] for v in values]
+                for v, ys in zip(values, at, strict=True):
+                    ax.scatter([v] * len(ys), ys, color=color, s=12, alpha=0.5)
+                ax.plot(values, [np.mean(ys) for ys in at], color=color, marker="o",
+                        label=shift)
+            ax.set_xlabel(name)
+            ax.set_ylabel(metric.replace("_", " "))
+            ax.set_ylim(-0.05, 1.05)
+            ax.grid(alpha=0.3)
+            if row == 0 and col == 0:
+                ax.legend(fontsize=7, title="shift", title_fontsize=7)
+    fig.suptitle(f"{result['env']}, shield {result['shield']}: {len(result['points'])} grid "
+                 f"points x {result['seeds']} seeds", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(out)
+    plt.close(fig)
+    return Path(out)

@@ -267,7 +267,8 @@ def _report_interrupt(run_dir: Path, aside: Path | None, log) -> None:
 
 
 def run(config: Config, run_dir, seeds: int = 3, base_seed: int = 0, resume: bool = False,
-        force: bool = False, progress: bool = True, log=print, progress_fn=None) -> dict:
+        force: bool = False, progress: bool = True, log=print, progress_fn=None,
+        hypers=None) -> dict:
     """Train ``seeds`` independent learners, checkpointing after every chunk.
 
     Returns the summary dict (also written to ``summary.json``). Ctrl-C stops
@@ -279,6 +280,12 @@ def run(config: Config, run_dir, seeds: int = 3, base_seed: int = 0, resume: boo
     shows a progress bar (off with ``progress=False``). The run folder's record
     (``metrics.csv``, the checkpoint, ``policy.msgpack``, ``summary.json`` and
     the learning curve) is written either way.
+
+    ``hypers``, a ``hyper.Hyper`` with a leading axis of P points, trains
+    P × ``seeds`` learners in the one compiled program: point p's seed s is
+    the folder's run ``p * seeds + s`` (its column ``seed``), every point on
+    the same ``seeds`` keys. ``experiment.grid`` builds ``hypers`` and splits
+    the folder by point; ``summary.json`` here pools all P × seeds runs.
     """
     run_dir = Path(run_dir)
     _check_out_path(run_dir)
@@ -293,7 +300,7 @@ def run(config: Config, run_dir, seeds: int = 3, base_seed: int = 0, resume: boo
             lock.release()
             lock = _FolderLock(run_dir)
         return _run(config, run_dir, seeds, base_seed, resume, progress, log, aside,
-                    progress_fn)
+                    progress_fn, hypers)
     except BaseException as exc:
         if isinstance(exc, KeyboardInterrupt):
             # Anywhere after the folder exists: set-up, the first compile, a chunk.
@@ -308,23 +315,38 @@ def run(config: Config, run_dir, seeds: int = 3, base_seed: int = 0, resume: boo
         lock.release()
 
 
-def _run(config, run_dir, seeds, base_seed, resume, progress, log, aside, progress_fn):
+def _points(hypers) -> int:
+    return 1 if hypers is None else int(jax.tree.leaves(hypers)[0].shape[0])
+
+
+def _run(config, run_dir, seeds, base_seed, resume, progress, log, aside, progress_fn, hypers):
     meta_path = run_dir / "run.json"
+    points = _points(hypers)
     if resume:
         meta = _read_json(meta_path, ("seeds", "base_seed"))
         seeds, base_seed = meta["seeds"], meta["base_seed"]
         if not (isinstance(seeds, int) and seeds >= 1 and isinstance(base_seed, int)):
             raise RunError(f"{meta_path}: seeds must be an integer >= 1 and base_seed an "
                            "integer")
+        if meta.get("points", 1) != points:
+            raise RunError(f"{run_dir} trains {meta.get('points', 1)} grid point(s), not "
+                           f"{points}: resume a grid with python -m dsrl_jax sweep --resume "
+                           "on its sweep folder")
         problem = records.metrics_problem(run_dir, required=recover_checkpoint(run_dir))
         if problem:
             raise RunError(problem)
     else:
-        meta_path.write_text(json.dumps({"seeds": seeds, "base_seed": base_seed}))
+        meta = {"seeds": seeds, "base_seed": base_seed}
+        meta_path.write_text(json.dumps(meta if hypers is None else {**meta, "points": points}))
     fns = train.make_train_fns(config)
-    init = jax.jit(jax.vmap(fns.init))
     chunk_fn = jax.jit(jax.vmap(fns.run_chunk, in_axes=(0, None, None)), static_argnums=2)
-    state = init(seed_keys(base_seed, seeds))
+    keys = seed_keys(base_seed, seeds)
+    if hypers is None:
+        state = jax.jit(jax.vmap(fns.init))(keys)
+    else:  # every point on the same seed keys: the points differ in hyper only
+        flat = jax.tree.map(lambda x: jnp.repeat(x, seeds, axis=0), hypers)
+        state = jax.jit(jax.vmap(fns.init))(jnp.tile(keys, (points, 1)), flat)
+    runs = points * seeds
     done, elapsed = 0, 0.0
     if resume and recover_checkpoint(run_dir):
         state, ck = load_checkpoint(run_dir, jax.device_get(state))
@@ -336,7 +358,7 @@ def _run(config, run_dir, seeds, base_seed, resume, progress, log, aside, progre
     elif resume:  # stopped before its first checkpoint: start it from episode 0
         log(f"{run_dir} has no checkpoint yet; training it from episode 0")
         records.truncate_metrics(run_dir, 0)
-    state = _shard_over_seeds(state, seeds)
+    state = _shard_over_seeds(state, runs)
 
     compiled, compile_seconds = {}, 0.0
 
@@ -362,7 +384,7 @@ def _run(config, run_dir, seeds, base_seed, resume, progress, log, aside, progre
             dt = time.perf_counter() - t
             _check_finite(metrics, done)
             state, elapsed = new_state, elapsed + dt
-            steps_per_s = seeds * length * fns.env.horizon / dt
+            steps_per_s = runs * length * fns.env.horizon / dt
             records.append_metrics(run_dir, records.metric_rows(metrics, done, steps_per_s))
             done += length
             _save_checkpoint(run_dir, state, done, elapsed)
@@ -375,7 +397,7 @@ def _run(config, run_dir, seeds, base_seed, resume, progress, log, aside, progre
         bar.close()
         raise
     bar.close()
-    summary = summarise(run_dir, config, seeds, compile_seconds, elapsed)
+    summary = summarise(run_dir, config, runs, compile_seconds, elapsed)
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     try:
         plots.learning_curve(run_dir)

@@ -281,6 +281,7 @@ def ddpg_update(
     key: jax.Array,
     config: DDPGConfig,
     shield_fn: ShieldFn | None = None,
+    learning_rates: tuple | None = None,
 ) -> tuple[DDPGState, dict[str, jax.Array]]:
     """One critic step, one actor step (on the updated critic), Polyak targets.
 
@@ -292,14 +293,20 @@ def ddpg_update(
         config: Hyperparameters (static).
         shield_fn: `shield_fn(x (n,), u (m,)) -> u_r (m,)`, differentiable in
             u; vmapped over the batch. None means identity.
+        learning_rates: `(actor_lr, critic_lr)`, traced values allowed (a
+            hyperparameter sweep vmaps them); None: the config's.
 
     Returns:
         `(new_state, metrics)`; metrics are scalars: critic_loss, actor_loss,
         q_mean, target_mean, critic_grad_norm, actor_grad_norm, and `finite`
         (all losses and gradients finite).
     """
-    actor_opt = _optimizer(config.actor_lr, config)
-    critic_opt = _optimizer(config.critic_lr, config)
+    actor_lr, critic_lr = ((config.actor_lr, config.critic_lr) if learning_rates is None
+                           else learning_rates)
+    # Adam's state does not depend on the rate, so one built with a traced rate
+    # updates the state ddpg_init made with the config's.
+    actor_opt = _optimizer(actor_lr, config)
+    critic_opt = _optimizer(critic_lr, config)
 
     (c_loss, (q, y)), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
         state.critic_params, state, batch, config, shield_fn, key
