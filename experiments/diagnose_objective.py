@@ -76,7 +76,8 @@ def diagnose(run_dir: Path, states: int) -> dict:
         key = jax.random.PRNGKey(seed)
 
         def value(w, learner, buffer, key):
-            return objective(w, dro.Context(config, env, learner, buffer, key))
+            return objective(w, dro.Context(config, env, config.shield_params, learner, buffer,
+                                            key))
 
         grad = np.asarray(jax.jit(jax.grad(value))(omega, learner, buffer, key))
         offset = np.asarray(omega) - center

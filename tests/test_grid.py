@@ -70,6 +70,7 @@ def swept(tiny, tmp_path_factory, monkeypatch_module):
     return cfg, out, result, traces
 
 
+@pytest.mark.slow  # two whole-training compiles
 def test_traced_hyperparameters_give_the_numbers_of_the_config(alone):
     """The config's values passed as data (``Hyper``) train to the same bits as
     the plain ``train(key)``, which reads them from the config."""

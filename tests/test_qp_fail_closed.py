@@ -206,6 +206,14 @@ def test_far_satisfied_row_does_not_hide_the_others(dt, dist):
         np.testing.assert_allclose(u, [0.0, 1.0, 1.0, 1.0], atol=4 * np.finfo(dt).eps)
 
 
+def _retrace(monkeypatch):
+    """A jit of a new function around the solver's core, so it traces the
+    patched kernel: jit keeps traces per function object, and the module's
+    own holds the one it made of the real kernel."""
+    core = qp._solve.__wrapped__
+    monkeypatch.setattr(qp, "_solve", jax.jit(lambda *a: core(*a)))
+
+
 def test_a_wrong_feasibility_claim_is_refused(monkeypatch):
     """The row check at the returned u: a kernel that ignores its row and
     claims feasibility is not believed."""
@@ -213,6 +221,7 @@ def test_a_wrong_feasibility_claim_is_refused(monkeypatch):
         return jnp.clip(u_ref, lo, hi), jnp.zeros((), u_ref.dtype), jnp.ones((), bool)
 
     monkeypatch.setattr(qp._qp_one, "solve_one", ignores_the_row)
+    _retrace(monkeypatch)
     u_ref, A, b, lo, hi = well_posed_problem(np.float32, 1)
     # A new function object, so jit traces the patched kernel.
     u, info = jax.jit(lambda *a: qp.solve(*a))(u_ref, A, b, lo, hi)
@@ -225,6 +234,7 @@ def test_a_non_finite_kernel_result_falls_back_to_the_clip(monkeypatch):
         return nan, jnp.asarray(jnp.nan, u_ref.dtype), jnp.ones((), bool)
 
     monkeypatch.setattr(qp._qp_one, "solve_one", nan_kernel)
+    _retrace(monkeypatch)
     u_ref, A, b, lo, hi = well_posed_problem(np.float32, 1)
 
     def loss(*a):

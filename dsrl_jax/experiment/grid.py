@@ -142,7 +142,7 @@ def run(config: Config, grid: dict[str, tuple[float, ...]] | None, out_dir, seed
                       resume=resume, force=force, progress=progress, log=log, hypers=hypers)
     train_wall = time.perf_counter() - t0
     point_dirs = split(out_dir, grid_points, names, seeds, base_seed, flat)
-    evaluations = []
+    t0, evaluations = time.perf_counter(), []
     for i, point_dir in enumerate(point_dirs):
         per_shift, policy = {}, load_policy(point_dir)  # one compile for all its shifts
         for shift in shifts:
@@ -159,7 +159,8 @@ def run(config: Config, grid: dict[str, tuple[float, ...]] | None, out_dir, seed
         "episodes": config.episodes, "grid": grid, "shifts": list(shifts),
         "eval_episodes": eval_episodes, "machine": describe(),
         "compile_seconds": flat["compile_seconds"], "train_seconds": flat["train_seconds"],
-        "train_wall_seconds": train_wall, "steps_per_s": flat["steps_per_s"],
+        "train_wall_seconds": train_wall, "eval_seconds": time.perf_counter() - t0,
+        "steps_per_s": flat["steps_per_s"],
         "points": [],
     }
     for (values, _), name, point_dir, ev in zip(grid_points, names, point_dirs, evaluations,
