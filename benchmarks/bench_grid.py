@@ -87,10 +87,11 @@ def main(argv=None):
         f"{r['single_compile_mean_s']:.1f} each | {r['single_steps_per_s']:.0f} |",
         "",
         f"The grid takes {r['sequential_wall_s'] / r['grid_wall_s']:.1f}x less wall time; its "
-        f"compile is {r['grid_compile_s'] / r['single_compile_s']:.2f}x one run's. The "
-        "ratio shrinks with the episode count: on this CPU one seed already fills the "
-        "cores at these network sizes, so the grid saves the compiles and process starts, "
-        "not the training arithmetic.",
+        f"compile is {r['grid_compile_s'] / r['single_compile_s']:.2f}x one run's. Per env "
+        f"step the grid trains at {r['grid_steps_per_s'] / r['single_steps_per_s']:.2f}x the "
+        "single runs' rate (steps/s of each run's last chunk), so over a longer training the "
+        "gain tends to what the grid saves up front: the other runs' compiles and process "
+        "starts.",
     ]
     write_section(Path(args.out), "\n".join(lines), START, END)
     return r

@@ -139,7 +139,8 @@ def run(config: Config, grid: dict[str, tuple[float, ...]] | None, out_dir, seed
         f"{len(grid_points) * seeds} runs in one program")
     t0 = time.perf_counter()
     flat = runner.run(config, out_dir / TRAIN_DIR, seeds=seeds, base_seed=base_seed,
-                      resume=resume, force=force, progress=progress, log=log, hypers=hypers)
+                      resume=resume, force=force, progress=progress, log=log, hypers=hypers,
+                      go_on=f"python -m dsrl_jax sweep --resume {out_dir}")
     train_wall = time.perf_counter() - t0
     point_dirs = split(out_dir, grid_points, names, seeds, base_seed, flat)
     t0, evaluations = time.perf_counter(), []
@@ -215,9 +216,12 @@ def split(out_dir: Path, grid_points, names, seeds: int, base_seed: int, flat: d
 
 
 def markdown_table(result: dict) -> str:
-    """One row per point: its values, the final training window, and each shift."""
+    """One row per point: its values, the training run's own evaluation over
+    its final window (``summary.json``), its violating training episodes, and
+    each evaluation shift."""
     names = list(result["grid"])
-    head = [*names, "train success", "train violations", "violating training episodes"]
+    head = [*names, "final window: success", "final window: violation rate",
+            "violating training episodes (all seeds)"]
     for shift in result["shifts"]:
         head += [f"{shift}: violation rate", f"{shift}: success"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]

@@ -251,24 +251,25 @@ def _saved_episodes(run_dir: Path):
     return None
 
 
-def _report_interrupt(run_dir: Path, aside: Path | None, log) -> None:
-    """One line saying what an interrupted run left and how to go on."""
+def _report_interrupt(run_dir: Path, aside: Path | None, log, go_on: str | None = None) -> None:
+    """One line saying what an interrupted run left and how to go on
+    (``go_on``: the command that continues it, by default ``--resume DIR``)."""
     saved = _saved_episodes(run_dir)
+    go_on = go_on or f"--resume {run_dir}"
     if aside is not None:
         log(f"interrupted before the first checkpoint; the replaced run is back in {run_dir}")
     elif not (run_dir / "run.json").exists():
         log(f"interrupted before training started; {run_dir} holds no run")
     elif saved is not None:
         log(f"interrupted: checkpoint after episode {saved} kept in {run_dir}; continue "
-            f"with --resume {run_dir}")
+            f"with {go_on}")
     else:
-        log(f"interrupted before the first checkpoint; --resume {run_dir} trains it from "
-            "episode 0")
+        log(f"interrupted before the first checkpoint; {go_on} trains it from episode 0")
 
 
 def run(config: Config, run_dir, seeds: int = 3, base_seed: int = 0, resume: bool = False,
         force: bool = False, progress: bool = True, log=print, progress_fn=None,
-        hypers=None) -> dict:
+        hypers=None, go_on: str | None = None) -> dict:
     """Train ``seeds`` independent learners, checkpointing after every chunk.
 
     Returns the summary dict (also written to ``summary.json``). Ctrl-C stops
@@ -286,6 +287,8 @@ def run(config: Config, run_dir, seeds: int = 3, base_seed: int = 0, resume: boo
     the folder's run ``p * seeds + s`` (its column ``seed``), every point on
     the same ``seeds`` keys. ``experiment.grid`` builds ``hypers`` and splits
     the folder by point; ``summary.json`` here pools all P × seeds runs.
+    ``go_on`` is the command an interrupt names to continue (default
+    ``--resume run_dir``).
     """
     run_dir = Path(run_dir)
     _check_out_path(run_dir)
@@ -304,7 +307,7 @@ def run(config: Config, run_dir, seeds: int = 3, base_seed: int = 0, resume: boo
     except BaseException as exc:
         if isinstance(exc, KeyboardInterrupt):
             # Anywhere after the folder exists: set-up, the first compile, a chunk.
-            _report_interrupt(run_dir, aside, log)
+            _report_interrupt(run_dir, aside, log, go_on)
         elif isinstance(exc, RunError) and created and not recover_checkpoint(run_dir):
             # Refused before anything was trained (e.g. a chunk too large for
             # memory): a folder this call created holds nothing worth keeping.
