@@ -19,7 +19,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from benchmarks.bench_train import write_section
+from benchmarks.report import write_section
 from dsrl_jax.experiment.machine import describe
 
 START, END = "<!-- bench-grid:start -->", "<!-- bench-grid:end -->"

@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from benchmarks.report import write_section
 from dsrl_jax import qp
 from dsrl_jax.experiment.machine import describe
 
@@ -89,7 +90,7 @@ def run(reps=7):
 
 
 def _markdown(rows, command):
-    lines = [START, "## QP layer (`dsrl_jax.qp`) vs jaxopt BoxOSQP", "",
+    lines = ["## QP layer (`dsrl_jax.qp`) vs jaxopt BoxOSQP", "",
              f"Machine: {describe()}. float32, m = {M}, jit(vmap), median of repeated "
              "timed calls after block_until_ready. BoxOSQP: tol 1e-5, implicit diff. "
              "Compile = first call minus steady-state call.", "",
@@ -100,18 +101,7 @@ def _markdown(rows, command):
     for k, n, op, a, b, sp, ca, cb in rows:
         lines.append(f"| {k} | {n} | {op} | {a:,.0f} | {b:,.0f} | {sp:,.0f}x | "
                      f"{ca:.2f} | {cb:.2f} |")
-    return "\n".join(lines + [END])
-
-
-def write_section(path, section):
-    text = open(path).read() if os.path.exists(path) else "# Benchmarks\n"
-    if START in text and END in text:
-        pre, rest = text.split(START, 1)
-        text = pre + section + rest.split(END, 1)[1]
-    else:
-        text = text.rstrip("\n") + "\n\n" + section + "\n"
-    with open(path, "w") as f:
-        f.write(text)
+    return "\n".join(lines)
 
 
 def main():
@@ -122,7 +112,7 @@ def main():
     rows = run(a.reps)
     py = os.path.relpath(sys.executable) if ".venv" in sys.executable else "python"
     command = " ".join([py, "-m", "benchmarks.bench_qp", *sys.argv[1:]])
-    write_section(a.out, _markdown(rows, command))
+    write_section(a.out, _markdown(rows, command), START, END)
 
 
 if __name__ == "__main__":

@@ -14,6 +14,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
+from benchmarks.report import write_section
 from dsrl_jax import configs, train
 from dsrl_jax.experiment.machine import describe
 from dsrl_jax.experiment.runner import seed_keys
@@ -42,17 +43,6 @@ def measure(env: str, shield: str, seeds: int, episodes: int = 2) -> dict:
     steps = seeds * episodes * fns.env.horizon
     return {"env": env, "shield": shield, "seeds": seeds, "steps_per_s": steps / run_s,
             "compile_s": compile_s}
-
-
-def write_section(path: Path, body: str, start: str = START, end: str = END) -> None:
-    """Replace the section between ``start`` and ``end`` (append it if absent)."""
-    text = path.read_text() if path.exists() else "# Benchmarks\n"
-    section = f"{start}\n{body}\n{end}"
-    if start in text and end in text:
-        text = text[: text.index(start)] + section + text[text.index(end) + len(end):]
-    else:
-        text = text.rstrip() + "\n\n" + section + "\n"
-    path.write_text(text)
 
 
 def main(argv=None):
@@ -85,7 +75,7 @@ def main(argv=None):
     for r in rows:
         lines.append(f"| {r['shield']} | {r['seeds']} | {r['steps_per_s']:.0f} | "
                      f"{r['steps_per_s'] / r['seeds']:.0f} | {r['compile_s']:.1f} |")
-    write_section(Path(args.out), "\n".join(lines))
+    write_section(Path(args.out), "\n".join(lines), START, END)
 
 
 if __name__ == "__main__":
