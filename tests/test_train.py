@@ -185,8 +185,9 @@ def test_resume_reproduces_uninterrupted_run(uninterrupted, tmp_path, monkeypatc
             raise KeyboardInterrupt
 
     monkeypatch.setattr(runner, "_save_checkpoint", save_then_interrupt)
-    with pytest.raises(KeyboardInterrupt):
-        runner.run(cfg, cut, seeds=2, progress=False, log=lambda *_: None)
+    with pytest.raises(KeyboardInterrupt):  # a checkpoint after every chunk
+        runner.run(cfg, cut, seeds=2, progress=False, log=lambda *_: None,
+                   checkpoint_seconds=0)
     meta = json.loads((cut / "checkpoint" / "meta.json").read_text())
     assert meta["episodes_done"] == 2
     monkeypatch.setattr(runner, "_save_checkpoint", real_save)
@@ -202,28 +203,66 @@ def test_resume_reproduces_uninterrupted_run(uninterrupted, tmp_path, monkeypatc
         assert (cut / name).exists()
 
 
+def test_an_interrupt_saves_the_last_chunk_that_no_timed_checkpoint_kept(uninterrupted,
+                                                                           tmp_path,
+                                                                           monkeypatch):
+    """Checkpoints at most every ``checkpoint_seconds`` (here never during the
+    loop): Ctrl-C after the second chunk saves that chunk's state, the rows
+    past it are dropped on resume, and the resumed run ends where an
+    uninterrupted one does."""
+    cfg, full = uninterrupted
+    cut = tmp_path / "cut"
+    saves = []
+    real_save = runner._save_checkpoint
+
+    def counted(*args, **kw):
+        saves.append(args[2])
+        real_save(*args, **kw)
+
+    def stop_after_second_chunk(done, metrics):
+        if done == 4:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(runner, "_save_checkpoint", counted)
+    with pytest.raises(KeyboardInterrupt):
+        runner.run(cfg, cut, seeds=2, progress=False, log=lambda *_: None,
+                   progress_fn=stop_after_second_chunk, checkpoint_seconds=float("inf"))
+    monkeypatch.setattr(runner, "_save_checkpoint", real_save)
+    assert saves == [4]  # nothing during the loop, the last chunk on the interrupt
+    runner.run(None, cut, resume=True, progress=False)
+    assert (full / "checkpoint" / "state.msgpack").read_bytes() == \
+        (cut / "checkpoint" / "state.msgpack").read_bytes()
+    cols = list(runner.METRIC_COLUMNS)
+    assert [[r[c] for c in cols] for r in runner.read_metrics(full)] == \
+        [[r[c] for c in cols] for r in runner.read_metrics(cut)]
+
+
 def test_a_save_cut_between_its_renames_resumes_from_the_newer_checkpoint(uninterrupted,
                                                                           tmp_path,
                                                                           monkeypatch):
-    """An interrupt after the old checkpoint is moved aside and before the new
-    one takes its name leaves no ``checkpoint``; resuming restores the new one
-    (its chunk's metrics are already written) and ends where an uninterrupted
-    run ends."""
+    """A process killed after the old checkpoint is moved aside and before the
+    new one takes its name (no handler runs: SIGKILL, power loss) leaves no
+    ``checkpoint``; resuming restores the new one (its chunk's metrics are
+    already written) and ends where an uninterrupted run ends."""
     cfg, full = uninterrupted
     cut = tmp_path / "cut"
     real_replace = runner.os.replace
     calls = []
 
-    def replace_then_interrupt(src, dst):
+    class Killed(BaseException):
+        """Not a KeyboardInterrupt: the runner's save-on-interrupt does not run."""
+
+    def replace_then_die(src, dst):
         if Path(src).name == "checkpoint.tmp":
             calls.append(src)
             if len(calls) == 2:  # the second save, after checkpoint -> checkpoint.old
-                raise KeyboardInterrupt
+                raise Killed
         return real_replace(src, dst)
 
-    monkeypatch.setattr(runner.os, "replace", replace_then_interrupt)
-    with pytest.raises(KeyboardInterrupt):
-        runner.run(cfg, cut, seeds=2, progress=False, log=lambda *_: None)
+    monkeypatch.setattr(runner.os, "replace", replace_then_die)
+    with pytest.raises(Killed):
+        runner.run(cfg, cut, seeds=2, progress=False, log=lambda *_: None,
+                   checkpoint_seconds=0)
     monkeypatch.setattr(runner.os, "replace", real_replace)
     assert not (cut / "checkpoint").exists()
     assert (cut / "checkpoint.tmp" / "meta.json").exists() and (cut / "checkpoint.old").exists()
@@ -340,6 +379,8 @@ def test_sharded_seeds_match_one_device(tiny, tmp_path):
         (["train", "--set", "omega_lr=-0.1"], "omega_lr"),
         (["train", "--resume", "runs/x", "--set", "episodes=9"], "--resume continues"),
         (["train", "--resume", "runs/x", "--shield", "dsrl"], "--shield cannot change"),
+        (["train", "--checkpoint-every", "-1"], "--checkpoint-every must be >= 0"),
+        (["sweep", "--checkpoint-every", "nan"], "--checkpoint-every must be >= 0"),
     ],
 )
 def test_cli_bad_input_exits_2_with_one_line(argv, match, capsys):

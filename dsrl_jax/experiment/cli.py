@@ -90,7 +90,8 @@ def _train(args) -> int:
         summary = runner.run(config, run_dir, seeds=seeds,
                              base_seed=0 if args.seed is None else args.seed,
                              resume=bool(args.resume), force=args.force,
-                             progress=not args.quiet)
+                             progress=not args.quiet,
+                             checkpoint_seconds=args.checkpoint_every)
     except runner.RunError as exc:
         raise UsageError(str(exc)) from None
     except runner.TrainingDiverged as exc:
@@ -145,7 +146,8 @@ def _sweep(args) -> int:
         result = grid.run(config, values, out, seeds=4 if args.seeds is None else args.seeds,
                           base_seed=0 if args.seed is None else args.seed,
                           resume=grid_resume, force=args.force, shifts=shifts,
-                          eval_episodes=eval_episodes, progress=not args.quiet)
+                          eval_episodes=eval_episodes, progress=not args.quiet,
+                          checkpoint_seconds=args.checkpoint_every)
     except runner.RunError as exc:
         raise UsageError(str(exc)) from None
     except runner.TrainingDiverged as exc:
@@ -222,6 +224,11 @@ def parser() -> argparse.ArgumentParser:
         t.add_argument("--force", action="store_true",
                        help="replace an existing --out that holds a run (nothing else)")
         t.add_argument("--quiet", action="store_true", help="no progress bar")
+        t.add_argument("--checkpoint-every", type=float, default=runner.CHECKPOINT_SECONDS,
+                       metavar="SECONDS",
+                       help="save the whole state (replay buffers included) at most this "
+                            "often, and always at the end and on Ctrl-C or kill (default "
+                            f"{runner.CHECKPOINT_SECONDS:g}; 0: after every chunk)")
         t.add_argument("--set", nargs="*", action="extend", default=[], metavar="FIELD=VALUE",
                        help="config overrides, e.g. ddpg.actor_lr=3e-4 env.dt=0.02")
         t.set_defaults(func=_train, default_seeds=default_seeds)
@@ -274,6 +281,9 @@ def main(argv=None) -> int:
     try:
         if getattr(args, "seeds", None) is not None and args.seeds < 1:
             raise UsageError(f"--seeds must be >= 1, got {args.seeds}")
+        if not getattr(args, "checkpoint_every", 0.0) >= 0:
+            raise UsageError(f"--checkpoint-every must be >= 0 seconds, got "
+                             f"{args.checkpoint_every}")
         code = args.func(args)
     except UsageError as exc:
         print(f"error: {exc}", file=sys.stderr)

@@ -102,7 +102,7 @@ def points(config: Config, grid: dict[str, tuple[float, ...]]) -> list[tuple[dic
 def run(config: Config, grid: dict[str, tuple[float, ...]] | None, out_dir, seeds: int = 4,
         base_seed: int = 0, resume: bool = False, force: bool = False,
         shifts=DEFAULT_SHIFTS, eval_episodes: int = 32, progress: bool = True,
-        log=print) -> dict:
+        log=print, checkpoint_seconds: float = runner.CHECKPOINT_SECONDS) -> dict:
     """Train ``config`` at every grid point × ``seeds`` in one compiled program,
     split the result into one run folder per point, evaluate each under
     ``shifts`` and write the sweep's table and figure. ``resume=True``
@@ -140,7 +140,8 @@ def run(config: Config, grid: dict[str, tuple[float, ...]] | None, out_dir, seed
     t0 = time.perf_counter()
     flat = runner.run(config, out_dir / TRAIN_DIR, seeds=seeds, base_seed=base_seed,
                       resume=resume, force=force, progress=progress, log=log, hypers=hypers,
-                      go_on=f"python -m dsrl_jax sweep --resume {out_dir}")
+                      go_on=f"python -m dsrl_jax sweep --resume {out_dir}",
+                      checkpoint_seconds=checkpoint_seconds)
     train_wall = time.perf_counter() - t0
     point_dirs = split(out_dir, grid_points, names, seeds, base_seed, flat)
     t0, evaluations = time.perf_counter(), []

@@ -32,6 +32,11 @@ from dsrl_jax.policy import save_policy
 
 CHECKPOINT = "checkpoint"
 LOCK = ".lock"
+# The whole state (replay buffers included: 189 MB at 32 seeds of the 2x64
+# reference networks) is saved at most this often, and always at the end and
+# on an interrupt; a run killed without a chance to save loses at most this
+# much training, and --resume still continues exactly from the last save.
+CHECKPOINT_SECONDS = 60.0
 
 
 class RunError(RuntimeError):
@@ -269,12 +274,16 @@ def _report_interrupt(run_dir: Path, aside: Path | None, log, go_on: str | None 
 
 def run(config: Config, run_dir, seeds: int = 3, base_seed: int = 0, resume: bool = False,
         force: bool = False, progress: bool = True, log=print, progress_fn=None,
-        hypers=None, go_on: str | None = None) -> dict:
-    """Train ``seeds`` independent learners, checkpointing after every chunk.
+        hypers=None, go_on: str | None = None,
+        checkpoint_seconds: float = CHECKPOINT_SECONDS) -> dict:
+    """Train ``seeds`` independent learners, checkpointing between chunks.
 
-    Returns the summary dict (also written to ``summary.json``). Ctrl-C stops
-    after writing the last completed chunk's checkpoint; ``resume=True``
-    continues to exactly the parameters an uninterrupted run reaches.
+    Returns the summary dict (also written to ``summary.json``). The state is
+    checkpointed after a chunk once ``checkpoint_seconds`` have passed since
+    the last save (0: after every chunk), after the last chunk, and on Ctrl-C
+    or SIGTERM (the last completed chunk's state); ``resume=True`` continues
+    to exactly the parameters an uninterrupted run reaches. The policy file
+    is written after every chunk.
 
     ``progress_fn(episodes_done, metrics)`` is called after every chunk with
     that chunk's metrics (arrays of shape (seeds, episodes)); the default
@@ -303,7 +312,7 @@ def run(config: Config, run_dir, seeds: int = 3, base_seed: int = 0, resume: boo
             lock.release()
             lock = _FolderLock(run_dir)
         return _run(config, run_dir, seeds, base_seed, resume, progress, log, aside,
-                    progress_fn, hypers)
+                    progress_fn, hypers, checkpoint_seconds)
     except BaseException as exc:
         if isinstance(exc, KeyboardInterrupt):
             # Anywhere after the folder exists: set-up, the first compile, a chunk.
@@ -322,7 +331,8 @@ def _points(hypers) -> int:
     return 1 if hypers is None else int(jax.tree.leaves(hypers)[0].shape[0])
 
 
-def _run(config, run_dir, seeds, base_seed, resume, progress, log, aside, progress_fn, hypers):
+def _run(config, run_dir, seeds, base_seed, resume, progress, log, aside, progress_fn, hypers,
+         checkpoint_seconds):
     meta_path = run_dir / "run.json"
     points = _points(hypers)
     if resume:
@@ -362,6 +372,7 @@ def _run(config, run_dir, seeds, base_seed, resume, progress, log, aside, progre
         log(f"{run_dir} has no checkpoint yet; training it from episode 0")
         records.truncate_metrics(run_dir, 0)
     state = _shard_over_seeds(state, runs)
+    first_done = done
 
     compiled, compile_seconds = {}, 0.0
 
@@ -377,6 +388,17 @@ def _run(config, run_dir, seeds, base_seed, resume, progress, log, aside, progre
     bar = ProgressBar(config.episodes, done, progress)
     progress_fn = bar if progress_fn is None else progress_fn
     steps_per_s = 0.0
+    saved, last_save = done, time.monotonic()
+    loop_start, loop_compile = time.perf_counter(), compile_seconds
+
+    def save():
+        nonlocal saved, last_save, aside
+        _save_checkpoint(run_dir, state, done, elapsed)
+        saved, last_save = done, time.monotonic()
+        if aside is not None:  # the new run has a checkpoint: the old one can go
+            shutil.rmtree(aside, ignore_errors=True)
+            aside = None
+
     try:
         while done < config.episodes:
             length = min(config.chunk_episodes, config.episodes - done)
@@ -386,21 +408,28 @@ def _run(config, run_dir, seeds, base_seed, resume, progress, log, aside, progre
             metrics = jax.device_get(metrics)
             dt = time.perf_counter() - t
             _check_finite(metrics, done)
-            state, elapsed = new_state, elapsed + dt
             steps_per_s = runs * length * fns.env.horizon / dt
             records.append_metrics(run_dir, records.metric_rows(metrics, done, steps_per_s))
-            done += length
-            _save_checkpoint(run_dir, state, done, elapsed)
+            # One statement (no interrupt lands inside it): the state, its
+            # episode count and time move together, so an interrupt's save is
+            # consistent; metrics rows past a save are dropped on --resume.
+            state, elapsed, done = new_state, elapsed + dt, done + length
             save_policy(run_dir, state.learner.actor_params, state.omega)
-            if aside is not None:  # the new run has a checkpoint: the old one can go
-                shutil.rmtree(aside, ignore_errors=True)
-                aside = None
+            if done >= config.episodes or time.monotonic() - last_save >= checkpoint_seconds:
+                save()
             progress_fn(done, {**metrics, "steps_per_s": steps_per_s})
     except KeyboardInterrupt:
         bar.close()
+        if done > saved:  # keep the last completed chunk
+            save()
         raise
     bar.close()
+    loop_seconds = time.perf_counter() - loop_start - (compile_seconds - loop_compile)
     summary = summarise(run_dir, config, runs, compile_seconds, elapsed)
+    if loop_seconds > 0 and done > first_done:
+        # What the user gets: this call's trained steps over its loop's wall
+        # time (compiles excluded, checkpoints and records included).
+        summary["wall_steps_per_s"] = runs * (done - first_done) * fns.env.horizon / loop_seconds
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     try:
         plots.learning_curve(run_dir)
