@@ -65,18 +65,39 @@ def build_config(env: str, shield: str | None, episodes: int | None, pairs: list
 DEFAULT_ENV, DEFAULT_SHIELD = "dubins1", "dsrl"
 
 
+def _refuse_flags_on_resume(args, what: str, hint: str = "") -> None:
+    """A resumed run or sweep continues with what it saved; a flag that would
+    be silently ignored is refused instead."""
+    given = [flag for flag, value in (
+        ("--grid", getattr(args, "grid", None)), ("--set", args.set or None),
+        ("--shield", args.shield), ("--episodes", args.episodes), ("--env", args.env),
+        ("--seeds", args.seeds), ("--seed", args.seed), ("--out", args.out),
+        ("--force", args.force or None)) if value is not None]
+    if given:
+        raise UsageError(f"--resume continues {what}; {', '.join(given)} cannot change "
+                         f"it{hint}")
+
+
+def _training(start):
+    """``(start(), None)``, or ``(None, exit code)``: a refused folder is a usage
+    error (exit 2), a divergence exits 1, an interrupt with its signal's code."""
+    try:
+        return start(), None
+    except runner.RunError as exc:
+        raise UsageError(str(exc)) from None
+    except runner.TrainingDiverged as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return None, 1
+    except KeyboardInterrupt as exc:
+        return None, interrupts.exit_code(exc)
+
+
 def _train(args) -> int:
     if args.resume:
         # A resumed run continues with the config, seeds and folder saved in it;
         # a flag given here would be silently ignored, so refuse it.
-        given = [flag for flag, value in (
-            ("--set", args.set or None), ("--shield", args.shield), ("--episodes", args.episodes),
-            ("--env", args.env), ("--seeds", args.seeds), ("--seed", args.seed),
-            ("--out", args.out), ("--force", args.force or None)) if value is not None]
-        if given:
-            raise UsageError(f"--resume continues a run with its saved config.json and "
-                             f"run.json; {', '.join(given)} cannot change it (start a new "
-                             "--out instead)")
+        _refuse_flags_on_resume(args, "a run with its saved config.json and run.json",
+                                " (start a new --out instead)")
         run_dir, config = Path(args.resume), None
     else:
         if args.episodes is not None and args.episodes < 1:
@@ -85,20 +106,13 @@ def _train(args) -> int:
                               args.episodes, args.set)
         stamp = time.strftime("%Y%m%d-%H%M%S")
         run_dir = Path(args.out or f"runs/{config.env}-{config.shield}-{stamp}")
-    try:
-        seeds = args.default_seeds if args.seeds is None else args.seeds
-        summary = runner.run(config, run_dir, seeds=seeds,
-                             base_seed=0 if args.seed is None else args.seed,
-                             resume=bool(args.resume), force=args.force,
-                             progress=not args.quiet,
-                             checkpoint_seconds=args.checkpoint_every)
-    except runner.RunError as exc:
-        raise UsageError(str(exc)) from None
-    except runner.TrainingDiverged as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt as exc:
-        return interrupts.exit_code(exc)
+    seeds = args.default_seeds if args.seeds is None else args.seeds
+    summary, code = _training(lambda: runner.run(
+        config, run_dir, seeds=seeds, base_seed=0 if args.seed is None else args.seed,
+        resume=bool(args.resume), force=args.force, progress=not args.quiet,
+        checkpoint_seconds=args.checkpoint_every))
+    if code is not None:
+        return code
     print(f"{run_dir}: success {summary['success_rate']['mean']:.2f} "
           f"violation rate {summary['violation_rate']['mean']:.3f} "
           f"return {summary['return']['mean']:.1f} "
@@ -121,14 +135,7 @@ def _sweep(args) -> int:
     if eval_episodes < 1:
         raise UsageError(f"--eval-episodes must be >= 1, got {eval_episodes}")
     if grid_resume:
-        given = [flag for flag, value in (
-            ("--grid", args.grid), ("--set", args.set or None), ("--shield", args.shield),
-            ("--episodes", args.episodes), ("--env", args.env), ("--seeds", args.seeds),
-            ("--seed", args.seed), ("--out", args.out), ("--force", args.force or None))
-            if value is not None]
-        if given:
-            raise UsageError(f"--resume continues a sweep with its saved grid.json and "
-                             f"config; {', '.join(given)} cannot change it")
+        _refuse_flags_on_resume(args, "a sweep with its saved grid.json and config")
         config, values, out = None, None, Path(args.resume)
     else:
         if args.episodes is not None and args.episodes < 1:
@@ -142,19 +149,13 @@ def _sweep(args) -> int:
             raise UsageError(str(exc).splitlines()[0]) from None
         stamp = time.strftime("%Y%m%d-%H%M%S")
         out = Path(args.out or f"runs/{config.env}-{config.shield}-grid-{stamp}")
-    try:
-        result = grid.run(config, values, out, seeds=4 if args.seeds is None else args.seeds,
-                          base_seed=0 if args.seed is None else args.seed,
-                          resume=grid_resume, force=args.force, shifts=shifts,
-                          eval_episodes=eval_episodes, progress=not args.quiet,
-                          checkpoint_seconds=args.checkpoint_every)
-    except runner.RunError as exc:
-        raise UsageError(str(exc)) from None
-    except runner.TrainingDiverged as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt as exc:
-        return interrupts.exit_code(exc)
+    result, code = _training(lambda: grid.run(
+        config, values, out, seeds=4 if args.seeds is None else args.seeds,
+        base_seed=0 if args.seed is None else args.seed, resume=grid_resume, force=args.force,
+        shifts=shifts, eval_episodes=eval_episodes, progress=not args.quiet,
+        checkpoint_seconds=args.checkpoint_every))
+    if code is not None:
+        return code
     print(grid.markdown_table(result))
     print(f"{out}: {len(result['points'])} points x {result['seeds']} seeds, "
           f"{result['steps_per_s']:.0f} steps/s, compile {result['compile_seconds']:.1f} s")
