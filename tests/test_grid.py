@@ -153,6 +153,16 @@ def test_train_resume_of_a_grid_folder_points_to_sweep(swept, capsys):
     assert "sweep --resume" in capsys.readouterr().err
 
 
+def test_grid_resume_of_a_folder_without_a_grid_is_refused(swept, capsys, tmp_path):
+    # --grid on a plain run folder would start a new sweep and drop --resume.
+    _, out, _, _ = swept
+    before = sorted(p.name for p in (out / grid.TRAIN_DIR).iterdir())
+    code = cli.main(["sweep", "--resume", str(out / grid.TRAIN_DIR), "--grid", "rho=0.1"])
+    err = capsys.readouterr().err
+    assert code == 2 and "is not a grid sweep" in err and err.count("\n") == 1, err
+    assert sorted(p.name for p in (out / grid.TRAIN_DIR).iterdir()) == before
+
+
 @pytest.mark.parametrize("args,match", [
     (["--grid"], "at least one NAME"),
     (["--grid", "rho"], "must look like NAME=V1,V2"),
