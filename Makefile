@@ -20,11 +20,12 @@ install:
 	.venv/bin/pip install -e ".[dev,bench]"
 
 # The unit tests are compile-bound (hundreds of small programs, each run a few
-# times), so they compile at XLA's backend optimisation level 0: about a third
-# less compile time, the same programs up to floating-point rounding, which the
-# tests' tolerances bound by argument. The slow suite and the benchmarks
-# compile as users' runs do.
-TEST_XLA_FLAGS = --xla_backend_optimization_level=0
+# times), so they compile at XLA's backend optimisation level 0 and with XLA's
+# older CPU loop emitters instead of its MLIR fusion emitters: together about a
+# third of the default compile time, the same programs up to floating-point
+# rounding, which the tests' tolerances bound by argument. The slow suite and
+# the benchmarks compile as users' runs do.
+TEST_XLA_FLAGS = --xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false
 
 test:
 	XLA_FLAGS="$$XLA_FLAGS $(TEST_XLA_FLAGS)" $(PY) -m pytest -q -m "not slow" -n 2 --dist loadscope --no-loadscope-reorder

@@ -1,6 +1,7 @@
 """Shared test fixtures. x64 is enabled per test via `jax.experimental.enable_x64`,
 never globally, so float32 behaviour is what the library ships."""
 import os
+import shutil
 import tempfile
 
 import pytest
@@ -11,6 +12,7 @@ os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 # programs, and a cached executable is the same executable (same numbers).
 # Tests of the cache itself point JAX elsewhere.
 _RUN = os.environ.get("PYTEST_XDIST_TESTRUNUID") or f"pid{os.getpid()}"
+_OWN_CACHE = "JAX_COMPILATION_CACHE_DIR" not in os.environ
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
                       os.path.join(tempfile.gettempdir(), "dsrl_jax-test-xla", _RUN))
 
@@ -44,3 +46,11 @@ LONGEST_FIRST = ("test_training_slow.py", "test_train.py", "test_qp.py", "test_b
 def pytest_collection_modifyitems(config, items):
     rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: keeps file order
+
+
+def pytest_sessionfinish(session, exitstatus):
+    # The run's cache is its own (tens of MB): the process that made it (the
+    # xdist controller, or a lone pytest) removes it; a cache the caller named
+    # is left alone.
+    if _OWN_CACHE and "PYTEST_XDIST_WORKER" not in os.environ:
+        shutil.rmtree(os.environ["JAX_COMPILATION_CACHE_DIR"], ignore_errors=True)
