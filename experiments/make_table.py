@@ -357,6 +357,33 @@ def per_seed(res) -> str:
     return "\n".join(parts) + "\n"
 
 
+ROBUST_REACH = "robust_reach_dubins2"
+
+
+def robust_reach(diag: dict) -> str:
+    """The hand-made controller behind the nominal and robust shields per
+    kappa (``experiments.diagnose_robust_reach``)."""
+    cases = (("no_shift", "no shift"), ("worst_shift", "worst force"),
+             ("worst_shift_feed_forward", "worst force, feed-forward of it"))
+    head = ["kappa", "shield"] + [f"{name}: violations / success / closest (m) / infeasible"
+                                  for _, name in cases]
+    out = [f"A hand-made PD + swirl controller on `{diag['env']}`, {diag['episodes']} "
+           f"evaluation episodes per cell, force size rho = {diag['rho']:g}, goal tolerance "
+           f"{diag['goal_tolerance']:g} m; closest: median closest approach to the goal; "
+           "infeasible: share of steps whose QP was infeasible "
+           "(`python -m experiments.diagnose_robust_reach`):", "",
+           "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for row in diag["rows"]:
+        cells = [f"{row['kappa']:g}", row["mode"]]
+        for key, _ in cases:
+            c = row[key]
+            cells.append(f"{_pct(c['violation_rate'])} / {_pct(c['success_rate'])} / "
+                         f"{c['closest_goal_distance_median']:.2f} / "
+                         f"{c['infeasible_step_rate']:.1%}")
+        out.append("| " + " | ".join(cells) + " |")
+    return "\n".join(out) + "\n"
+
+
 def _has_seeds(res) -> bool:
     """Whether a comparison carries the per-seed records its per-seed block needs."""
     modes = [res["modes"][m] for m in SHIELDED if m in res["modes"]]
@@ -372,6 +399,10 @@ def doc_blocks(results) -> dict[tuple[str, str], str]:
     for res in results:
         if _has_seeds(res):
             blocks[seeds_markers(res["env"])] = per_seed(res)
+    reach = COMMITTED / f"diagnose_{ROBUST_REACH}.json"
+    if reach.exists():  # a hand-made controller: no trained run it could be stale against
+        blocks[(f"<!-- {ROBUST_REACH}:start -->", f"<!-- {ROBUST_REACH}:end -->")] = \
+            robust_reach(json.loads(reach.read_text()))
     return blocks
 
 

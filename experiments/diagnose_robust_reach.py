@@ -1,0 +1,112 @@
+"""Does the robust shield leave dubins2's goal reachable? A hand-made controller behind it.
+
+A learned policy that fails behind a shield may fail because of the shield
+(its rows forbid every path to the goal) or because of the policy. This takes
+the learner out: a hand-made controller, a PD law on the goal error plus a
+swirl around the obstacle (so that the symmetric start does not stall on the
+disc), heading held at 0 so that body and world axes agree, with or without a
+feed-forward of the true force (the command an integral term converges to; a
+state-feedback policy has none, and under a constant force f settles about
+|f| / K_p from the goal). It runs behind the nominal and the robust shield for
+several CBF gains kappa = (k, k), on the evaluation's 32 episodes, without a
+shift and under the worst of 16 force directions of size rho (the evaluation's
+adversarial protocol, chosen for the PD law without feed-forward).
+
+Run: .venv/bin/python -m experiments.diagnose_robust_reach
+Writes results/diagnose_robust_reach_dubins2.json and its committed copy in docs/results/.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dsrl_jax import configs, rollout
+from dsrl_jax import evaluate as ev
+from dsrl_jax.experiment.machine import describe
+from dsrl_jax.policy import LoadedPolicy
+from experiments.common import write_result
+
+ENV = "dubins2"
+EPISODES = 32
+KAPPAS = (1.0, 2.0, 3.0)
+MODES = ("nominal", "robust")
+# PD on the goal error and the velocity, and a swirl that fades with the
+# distance from the disc's surface: a law that reaches the goal behind the
+# nominal shield without a shift (the table's first rows show it).
+GAINS = {"kp": 2.0, "kd": 2.0, "swirl": 0.6}
+
+
+def controller(config, feed_forward):
+    """The hand-made law ``obs -> u`` of dubins2; ``feed_forward`` (2,) is
+    subtracted from the commanded world acceleration."""
+    cfg = config.env_config
+    goal = jnp.asarray(cfg.goal)
+    centre, radius = jnp.asarray(cfg.obstacles[0][:2]), cfg.obstacles[0][2]
+
+    def actor(obs):
+        offset, sin, cos, v, turn = obs[:2], obs[2], obs[3], obs[4:6], obs[6]
+        r = offset + goal - centre
+        dist = jnp.linalg.norm(r)
+        tangent = jnp.array([-r[1], r[0]]) / dist
+        a = (-GAINS["kp"] * offset - GAINS["kd"] * v - feed_forward
+             + GAINS["swirl"] * tangent * jnp.exp(-(dist - radius)))
+        body = jnp.array([cos * a[0] + sin * a[1], -sin * a[0] + cos * a[1]])
+        return jnp.clip(jnp.concatenate([body, (-2.0 * turn - 2.0 * jnp.arctan2(sin, cos))[None]]),
+                        -1.0, 1.0)
+
+    return actor
+
+
+def episodes(config, actor, shift):
+    """Violation, success, lowest h, the closest approach to the goal and the
+    share of steps whose QP was infeasible, over the evaluation's episodes
+    under the constant ``shift`` (the shield keeps the prior mean as its rows'
+    disturbance)."""
+    env = config.make_env()
+    keys = jax.random.split(jax.random.PRNGKey(1234), EPISODES)  # the evaluation's episodes
+
+    def one(key):
+        s0 = env.reset(key)
+        traj = rollout.rollout(env, actor, s0.pipeline_state, s0.info["disturbance"] + shift,
+                               env.disturbance_mean, config.shield_params)
+        return (jnp.min(traj.barriers), rollout.reached_goal(env, traj.states),
+                jnp.min(jax.vmap(env.goal_distance)(traj.states)), jnp.mean(traj.infeasible))
+
+    h, success, closest, infeasible = jax.device_get(jax.jit(jax.vmap(one))(keys))
+    return {"violation_rate": float(np.mean(h < 0)), "success_rate": float(np.mean(success)),
+            "min_h": float(np.min(h)), "closest_goal_distance_median": float(np.median(closest)),
+            "infeasible_step_rate": float(np.mean(infeasible))}
+
+
+def diagnose() -> dict:
+    base = configs.get(ENV)
+    out = {"env": ENV, "episodes": EPISODES, "gains": GAINS, "rho": base.rho,
+           "goal_tolerance": base.env_config.goal_tolerance, "machine": describe(), "rows": []}
+    for kappa in KAPPAS:
+        for mode in MODES:
+            config = base.override(shield=mode, **{"env.kappa": (kappa, kappa)})
+            n = config.make_env().state_size
+            pd = controller(config, jnp.zeros(2))
+            loaded = LoadedPolicy(config, {"none": jnp.zeros((1,))}, jnp.zeros((1, n)),
+                                  actor_factory=lambda _, pd=pd: pd)
+            worst = ev.evaluate(loaded, "adversarial", episodes=EPISODES)
+            direction = np.asarray(worst["per_seed"][0]["direction"])
+            shift = jnp.asarray(config.rho * direction, jnp.float32)
+            force = shift[3:5]
+            row = {"kappa": kappa, "mode": mode, "direction": direction.tolist(),
+                   "no_shift": episodes(config, pd, jnp.zeros(n)),
+                   "worst_shift": episodes(config, pd, shift),
+                   "worst_shift_feed_forward": episodes(config, controller(config, force), shift)}
+            out["rows"].append(row)
+            print(f"kappa {kappa} {mode}: " + "; ".join(
+                f"{k} {v['violation_rate']:.0%} violations, {v['success_rate']:.0%} success, "
+                f"closest {v['closest_goal_distance_median']:.2f} m"
+                for k, v in row.items() if isinstance(v, dict)), flush=True)
+    write_result(f"diagnose_robust_reach_{ENV}", out)
+    return out
+
+
+if __name__ == "__main__":
+    diagnose()
