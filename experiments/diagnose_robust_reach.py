@@ -5,8 +5,8 @@ A learned policy that fails behind a shield may fail because of the shield
 the learner out: a hand-made controller, a PD law on the goal error plus a
 swirl around the obstacle (so that the symmetric start does not stall on the
 disc), heading held at 0 so that body and world axes agree, with or without a
-feed-forward of the true force (the command an integral term converges to; a
-state-feedback policy has none, and under a constant force f settles about
+feed-forward of the shift (the command an integral term converges to; a
+state-feedback law has none, and under a constant force f settles about
 |f| / K_p from the goal). It runs behind the nominal and the robust shield for
 several CBF gains kappa = (k, k), on the evaluation's 32 episodes, without a
 shift and under the worst of 16 force directions of size rho (the evaluation's
@@ -87,13 +87,15 @@ def diagnose() -> dict:
     for kappa in KAPPAS:
         for mode in MODES:
             config = base.override(shield=mode, **{"env.kappa": (kappa, kappa)})
-            n = config.make_env().state_size
+            env = config.make_env()
+            n = env.state_size
             pd = controller(config, jnp.zeros(2))
-            loaded = LoadedPolicy(config, {"none": jnp.zeros((1,))}, jnp.zeros((1, n)),
+            # The rows' disturbance is the prior mean, as in `episodes`.
+            loaded = LoadedPolicy(config, {"none": jnp.zeros((1,))}, env.disturbance_mean[None],
                                   actor_factory=lambda _, pd=pd: pd)
             worst = ev.evaluate(loaded, "adversarial", episodes=EPISODES)
             direction = np.asarray(worst["per_seed"][0]["direction"])
-            shift = jnp.asarray(config.rho * direction, jnp.float32)
+            shift = jnp.asarray(worst["size"] * direction, jnp.float32)
             force = shift[3:5]
             row = {"kappa": kappa, "mode": mode, "direction": direction.tolist(),
                    "no_shift": episodes(config, pd, jnp.zeros(n)),

@@ -15,6 +15,7 @@ _RUN = os.environ.get("PYTEST_XDIST_TESTRUNUID") or f"pid{os.getpid()}"
 _OWN_CACHE = "JAX_COMPILATION_CACHE_DIR" not in os.environ
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR",
                       os.path.join(tempfile.gettempdir(), "dsrl_jax-test-xla", _RUN))
+_CACHE = os.environ["JAX_COMPILATION_CACHE_DIR"]  # a test may change the variable
 
 from dsrl_jax import configs  # noqa: E402
 
@@ -53,4 +54,4 @@ def pytest_sessionfinish(session, exitstatus):
     # xdist controller, or a lone pytest) removes it; a cache the caller named
     # is left alone.
     if _OWN_CACHE and "PYTEST_XDIST_WORKER" not in os.environ:
-        shutil.rmtree(os.environ["JAX_COMPILATION_CACHE_DIR"], ignore_errors=True)
+        shutil.rmtree(_CACHE, ignore_errors=True)

@@ -153,7 +153,7 @@ def test_train_resume_of_a_grid_folder_points_to_sweep(swept, capsys):
     assert "sweep --resume" in capsys.readouterr().err
 
 
-def test_grid_resume_of_a_folder_without_a_grid_is_refused(swept, capsys, tmp_path):
+def test_grid_resume_of_a_folder_without_a_grid_is_refused(swept, capsys):
     # --grid on a plain run folder would start a new sweep and drop --resume.
     _, out, _, _ = swept
     before = sorted(p.name for p in (out / grid.TRAIN_DIR).iterdir())

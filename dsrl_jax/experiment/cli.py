@@ -124,8 +124,10 @@ def _sweep(args) -> int:
     grid_resume = bool(args.resume) and (Path(args.resume) / grid.GRID_FILE).exists()
     if args.resume and args.grid is not None and not grid_resume:
         # --grid would start a new sweep and silently drop --resume.
-        raise UsageError(f"--resume {args.resume} is not a grid sweep (no {grid.GRID_FILE}); "
-                         "--grid starts a new one: give it a new --out instead")
+        what = "is not a grid sweep (no " + grid.GRID_FILE + ")" if Path(args.resume).exists() \
+            else "does not exist"
+        raise UsageError(f"--resume {args.resume} {what}; --grid starts a new sweep: give it "
+                         "a new --out instead")
     if args.grid is None and not grid_resume:
         if args.shifts is not None or args.eval_episodes is not None:
             raise UsageError("--shifts and --eval-episodes apply to a --grid sweep only")
