@@ -1,22 +1,26 @@
-"""Does the robust shield leave dubins2's goal reachable? A hand-made controller behind it.
+"""Does the robust shield leave the goal reachable? A hand-made controller behind it.
 
 A learned policy that fails behind a shield may fail because of the shield
 (its rows forbid every path to the goal) or because of the policy. This takes
-the learner out: a hand-made controller, a PD law on the goal error plus a
-swirl around the obstacle (so that the symmetric start does not stall on the
-disc), heading held at 0 so that body and world axes agree, with or without a
-feed-forward of the shift (the command an integral term converges to; a
-state-feedback law has none, and under a constant force f settles about
-|f| / K_p from the goal). It runs behind the nominal and the robust shield for
-several CBF gains kappa = (k, k), on the evaluation's 32 episodes, without a
-shift and under the worst of 16 force directions of size rho (the evaluation's
-adversarial protocol, chosen for the PD law without feed-forward).
+the learner out: a hand-made controller (``CONTROLLERS``: on dubins2 a PD law
+on the goal error plus a swirl around the obstacle, so that the symmetric
+start does not stall on the disc, with the heading held at 0 so that body and
+world axes agree; on quad2 a PD law on the goal error with gravity
+compensated), with or without a feed-forward of the shift (the command an
+integral term converges to; a state-feedback law has none, and under a
+constant force f settles about |f| / K_p from the goal). It runs behind the
+nominal and the robust shield for several CBF gains kappa = (k, k), on the
+evaluation's 32 episodes, without a shift and under the worst of 16 force
+directions of size rho (the evaluation's adversarial protocol, chosen for the
+law without feed-forward).
 
-Run: .venv/bin/python -m experiments.diagnose_robust_reach
-Writes results/diagnose_robust_reach_dubins2.json and its committed copy in docs/results/.
+Run: .venv/bin/python -m experiments.diagnose_robust_reach --env dubins2   (or quad2)
+Writes results/diagnose_robust_reach_<env>.json and its committed copy in docs/results/.
 """
 
 from __future__ import annotations
+
+import argparse
 
 import jax
 import jax.numpy as jnp
@@ -28,19 +32,17 @@ from dsrl_jax.experiment.machine import describe
 from dsrl_jax.policy import LoadedPolicy
 from experiments.common import write_result
 
-ENV = "dubins2"
 EPISODES = 32
 KAPPAS = (1.0, 2.0, 3.0)
 MODES = ("nominal", "robust")
-# PD on the goal error and the velocity, and a swirl that fades with the
-# distance from the disc's surface: a law that reaches the goal behind the
-# nominal shield without a shift (the table's first rows show it).
-GAINS = {"kp": 2.0, "kd": 2.0, "swirl": 0.6}
 
 
-def controller(config, feed_forward):
-    """The hand-made law ``obs -> u`` of dubins2; ``feed_forward`` (2,) is
-    subtracted from the commanded world acceleration."""
+def dubins2_controller(config, feed_forward):
+    """PD on the goal error and the velocity, and a swirl that fades with the
+    distance from the disc's surface; the force components of ``feed_forward``
+    (a disturbance vector, (n,)) are subtracted from the commanded world
+    acceleration."""
+    gains = CONTROLLERS["dubins2"][1]
     cfg = config.env_config
     goal = jnp.asarray(cfg.goal)
     centre, radius = jnp.asarray(cfg.obstacles[0][:2]), cfg.obstacles[0][2]
@@ -50,13 +52,41 @@ def controller(config, feed_forward):
         r = offset + goal - centre
         dist = jnp.linalg.norm(r)
         tangent = jnp.array([-r[1], r[0]]) / dist
-        a = (-GAINS["kp"] * offset - GAINS["kd"] * v - feed_forward
-             + GAINS["swirl"] * tangent * jnp.exp(-(dist - radius)))
+        a = (-gains["kp"] * offset - gains["kd"] * v - feed_forward[3:5]
+             + gains["swirl"] * tangent * jnp.exp(-(dist - radius)))
         body = jnp.array([cos * a[0] + sin * a[1], -sin * a[0] + cos * a[1]])
         return jnp.clip(jnp.concatenate([body, (-2.0 * turn - 2.0 * jnp.arctan2(sin, cos))[None]]),
                         -1.0, 1.0)
 
     return actor
+
+
+def quad2_controller(config, feed_forward):
+    """PD on the goal error and the velocity plus gravity, the force
+    components of ``feed_forward`` ((n,)) subtracted, clipped to the thrust box."""
+    gains = CONTROLLERS["quad2"][1]
+    cfg = config.env_config
+    low, high = jnp.asarray(cfg.action_low), jnp.asarray(cfg.action_high)
+    hover = jnp.array([0.0, 0.0, cfg.gravity])
+
+    def actor(obs):
+        offset, v = obs[:3], obs[3:6]
+        a = -gains["kp"] * offset - gains["kd"] * v - feed_forward[3:6]
+        return jnp.clip(a + hover, low, high)
+
+    return actor
+
+
+# Per env: the law and its gains. Each reaches the goal behind the nominal
+# shield without a shift (the tables' first rows show it).
+CONTROLLERS = {
+    "dubins2": (dubins2_controller, {"kp": 2.0, "kd": 2.0, "swirl": 0.6}),
+    "quad2": (quad2_controller, {"kp": 1.0, "kd": 2.0}),
+}
+DESCRIPTIONS = {
+    "dubins2": "a PD law on the goal error with a swirl around the disc, heading held at 0",
+    "quad2": "a PD law on the goal error with gravity compensated",
+}
 
 
 def episodes(config, actor, shift):
@@ -80,35 +110,40 @@ def episodes(config, actor, shift):
             "infeasible_step_rate": float(np.mean(infeasible))}
 
 
-def diagnose() -> dict:
-    base = configs.get(ENV)
-    out = {"env": ENV, "episodes": EPISODES, "gains": GAINS, "rho": base.rho,
-           "goal_tolerance": base.env_config.goal_tolerance, "machine": describe(), "rows": []}
+def diagnose(env_name: str) -> dict:
+    make_controller, gains = CONTROLLERS[env_name]
+    base = configs.get(env_name)
+    out = {"env": env_name, "episodes": EPISODES, "controller": DESCRIPTIONS[env_name],
+           "gains": gains, "rho": base.rho, "goal_tolerance": base.env_config.goal_tolerance,
+           "machine": describe(), "rows": []}
     for kappa in KAPPAS:
         for mode in MODES:
             config = base.override(shield=mode, **{"env.kappa": (kappa, kappa)})
             env = config.make_env()
             n = env.state_size
-            pd = controller(config, jnp.zeros(2))
+            law = make_controller(config, jnp.zeros(n))
             # The rows' disturbance is the prior mean, as in `episodes`.
             loaded = LoadedPolicy(config, {"none": jnp.zeros((1,))}, env.disturbance_mean[None],
-                                  actor_factory=lambda _, pd=pd: pd)
+                                  actor_factory=lambda _, law=law: law)
             worst = ev.evaluate(loaded, "adversarial", episodes=EPISODES)
             direction = np.asarray(worst["per_seed"][0]["direction"])
             shift = jnp.asarray(worst["size"] * direction, jnp.float32)
-            force = shift[3:5]
             row = {"kappa": kappa, "mode": mode, "direction": direction.tolist(),
-                   "no_shift": episodes(config, pd, jnp.zeros(n)),
-                   "worst_shift": episodes(config, pd, shift),
-                   "worst_shift_feed_forward": episodes(config, controller(config, force), shift)}
+                   "no_shift": episodes(config, law, jnp.zeros(n)),
+                   "worst_shift": episodes(config, law, shift),
+                   "worst_shift_feed_forward": episodes(config, make_controller(config, shift),
+                                                        shift)}
             out["rows"].append(row)
             print(f"kappa {kappa} {mode}: " + "; ".join(
                 f"{k} {v['violation_rate']:.0%} violations, {v['success_rate']:.0%} success, "
-                f"closest {v['closest_goal_distance_median']:.2f} m"
+                f"closest {v['closest_goal_distance_median']:.2f} m, "
+                f"{v['infeasible_step_rate']:.1%} infeasible"
                 for k, v in row.items() if isinstance(v, dict)), flush=True)
-    write_result(f"diagnose_robust_reach_{ENV}", out)
+    write_result(f"diagnose_robust_reach_{env_name}", out)
     return out
 
 
 if __name__ == "__main__":
-    diagnose()
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--env", default="dubins2", choices=sorted(CONTROLLERS))
+    diagnose(parser.parse_args().env)

@@ -357,7 +357,8 @@ def per_seed(res) -> str:
     return "\n".join(parts) + "\n"
 
 
-ROBUST_REACH = "robust_reach_dubins2"
+def robust_reach_markers(env: str) -> tuple[str, str]:
+    return f"<!-- robust_reach_{env}:start -->", f"<!-- robust_reach_{env}:end -->"
 
 
 def robust_reach(diag: dict) -> str:
@@ -367,11 +368,12 @@ def robust_reach(diag: dict) -> str:
              ("worst_shift_feed_forward", "worst force, feed-forward of it"))
     head = ["kappa", "shield"] + [f"{name}: violations / success / closest (m) / infeasible"
                                   for _, name in cases]
-    out = [f"A hand-made PD + swirl controller on `{diag['env']}`, {diag['episodes']} "
-           f"evaluation episodes per cell, force size rho = {diag['rho']:g}, goal tolerance "
-           f"{diag['goal_tolerance']:g} m; closest: median closest approach to the goal; "
-           "infeasible: share of steps whose QP was infeasible "
-           "(`python -m experiments.diagnose_robust_reach`):", "",
+    out = [f"The hand-made controller on `{diag['env']}` ({diag['controller']}; gains "
+           + ", ".join(f"{k} {v:g}" for k, v in diag["gains"].items())
+           + f"), {diag['episodes']} evaluation episodes per cell, force size rho = "
+           f"{diag['rho']:g}, goal tolerance {diag['goal_tolerance']:g} m; closest: median "
+           "closest approach to the goal; infeasible: share of steps whose QP was infeasible "
+           f"(`python -m experiments.diagnose_robust_reach --env {diag['env']}`):", "",
            "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for row in diag["rows"]:
         cells = [f"{row['kappa']:g}", row["mode"]]
@@ -399,10 +401,10 @@ def doc_blocks(results) -> dict[tuple[str, str], str]:
     for res in results:
         if _has_seeds(res):
             blocks[seeds_markers(res["env"])] = per_seed(res)
-    reach = COMMITTED / f"diagnose_{ROBUST_REACH}.json"
-    if reach.exists():  # a hand-made controller: no trained run it could be stale against
-        blocks[(f"<!-- {ROBUST_REACH}:start -->", f"<!-- {ROBUST_REACH}:end -->")] = \
-            robust_reach(json.loads(reach.read_text()))
+    for env in ENVS:  # a hand-made controller: no trained run it could be stale against
+        reach = COMMITTED / f"diagnose_robust_reach_{env}.json"
+        if reach.exists():
+            blocks[robust_reach_markers(env)] = robust_reach(json.loads(reach.read_text()))
     return blocks
 
 
