@@ -77,62 +77,68 @@ def quad2_controller(config, feed_forward):
     return actor
 
 
-# Per env: the law and its gains. Each reaches the goal behind the nominal
-# shield without a shift (the tables' first rows show it).
+# Per env: the law, its gains and a description for the table. Each reaches
+# the goal behind the nominal shield without a shift (the tables' first rows).
 CONTROLLERS = {
-    "dubins2": (dubins2_controller, {"kp": 2.0, "kd": 2.0, "swirl": 0.6}),
-    "quad2": (quad2_controller, {"kp": 1.0, "kd": 2.0}),
-}
-DESCRIPTIONS = {
-    "dubins2": "a PD law on the goal error with a swirl around the disc, heading held at 0",
-    "quad2": "a PD law on the goal error with gravity compensated",
+    "dubins2": (dubins2_controller, {"kp": 2.0, "kd": 2.0, "swirl": 0.6},
+                "a PD law on the goal error with a swirl around the disc, heading held at 0"),
+    "quad2": (quad2_controller, {"kp": 1.0, "kd": 2.0},
+              "a PD law on the goal error with gravity compensated"),
 }
 
 
-def episodes(config, actor, shift):
-    """Violation, success, lowest h, the closest approach to the goal and the
-    share of steps whose QP was infeasible, over the evaluation's episodes
-    under the constant ``shift`` (the shield keeps the prior mean as its rows'
-    disturbance)."""
+def law_policy(config, env_name):
+    """The hand-made law as a one-seed ``LoadedPolicy`` whose parameter is the
+    feed-forward, so evaluation's compiled episodes take it as data; the
+    shield's rows keep the prior mean."""
+    make = CONTROLLERS[env_name][0]
     env = config.make_env()
+    return LoadedPolicy(config, {"feed_forward": jnp.zeros((1, env.state_size))},
+                        env.disturbance_mean[None],
+                        actor_factory=lambda p: make(config, p["feed_forward"]))
+
+
+def _reach_metrics(env, policy_fn, omega_hat, params, x0, w):
+    """One episode's lowest h, success, closest approach to the goal and share
+    of infeasible steps (an ``evaluate._episode_fn`` metrics function)."""
+    traj = rollout.rollout(env, policy_fn, x0, w, omega_hat, params)
+    return {"min_h": jnp.min(traj.barriers), "success": rollout.reached_goal(env, traj.states),
+            "closest": jnp.min(jax.vmap(env.goal_distance)(traj.states)),
+            "infeasible": jnp.mean(traj.infeasible)}
+
+
+def episodes(policy, feed_forward, shift):
+    """Violation, success, lowest h, the closest approach to the goal and the
+    share of steps whose QP was infeasible over the evaluation's episodes,
+    under the constant ``shift``."""
     keys = jax.random.split(jax.random.PRNGKey(1234), EPISODES)  # the evaluation's episodes
-
-    def one(key):
-        s0 = env.reset(key)
-        traj = rollout.rollout(env, actor, s0.pipeline_state, s0.info["disturbance"] + shift,
-                               env.disturbance_mean, config.shield_params)
-        return (jnp.min(traj.barriers), rollout.reached_goal(env, traj.states),
-                jnp.min(jax.vmap(env.goal_distance)(traj.states)), jnp.mean(traj.infeasible))
-
-    h, success, closest, infeasible = jax.device_get(jax.jit(jax.vmap(one))(keys))
-    return {"violation_rate": float(np.mean(h < 0)), "success_rate": float(np.mean(success)),
-            "min_h": float(np.min(h)), "closest_goal_distance_median": float(np.median(closest)),
-            "infeasible_step_rate": float(np.mean(infeasible))}
+    fn = ev._episode_fn(policy, _reach_metrics)
+    m = jax.device_get(fn({"feed_forward": feed_forward}, policy.omega[0],
+                          jnp.tile(shift, (EPISODES, 1)), keys))
+    return {"violation_rate": float(np.mean(m["min_h"] < 0)),
+            "success_rate": float(np.mean(m["success"])), "min_h": float(np.min(m["min_h"])),
+            "closest_goal_distance_median": float(np.median(m["closest"])),
+            "infeasible_step_rate": float(np.mean(m["infeasible"]))}
 
 
 def diagnose(env_name: str) -> dict:
-    make_controller, gains = CONTROLLERS[env_name]
+    _, gains, description = CONTROLLERS[env_name]
     base = configs.get(env_name)
-    out = {"env": env_name, "episodes": EPISODES, "controller": DESCRIPTIONS[env_name],
+    out = {"env": env_name, "episodes": EPISODES, "controller": description,
            "gains": gains, "rho": base.rho, "goal_tolerance": base.env_config.goal_tolerance,
            "machine": describe(), "rows": []}
     for kappa in KAPPAS:
         for mode in MODES:
             config = base.override(shield=mode, **{"env.kappa": (kappa, kappa)})
-            env = config.make_env()
-            n = env.state_size
-            law = make_controller(config, jnp.zeros(n))
-            # The rows' disturbance is the prior mean, as in `episodes`.
-            loaded = LoadedPolicy(config, {"none": jnp.zeros((1,))}, env.disturbance_mean[None],
-                                  actor_factory=lambda _, law=law: law)
-            worst = ev.evaluate(loaded, "adversarial", episodes=EPISODES)
+            policy = law_policy(config, env_name)
+            none = jnp.zeros(policy.env.state_size)
+            worst = ev.evaluate(policy, "adversarial", episodes=EPISODES)
             direction = np.asarray(worst["per_seed"][0]["direction"])
             shift = jnp.asarray(worst["size"] * direction, jnp.float32)
             row = {"kappa": kappa, "mode": mode, "direction": direction.tolist(),
-                   "no_shift": episodes(config, law, jnp.zeros(n)),
-                   "worst_shift": episodes(config, law, shift),
-                   "worst_shift_feed_forward": episodes(config, make_controller(config, shift),
-                                                        shift)}
+                   "no_shift": episodes(policy, none, none),
+                   "worst_shift": episodes(policy, none, shift),
+                   "worst_shift_feed_forward": episodes(policy, shift, shift)}
             out["rows"].append(row)
             print(f"kappa {kappa} {mode}: " + "; ".join(
                 f"{k} {v['violation_rate']:.0%} violations, {v['success_rate']:.0%} success, "
