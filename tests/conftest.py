@@ -2,7 +2,9 @@
 never globally, so float32 behaviour is what the library ships."""
 import os
 import shutil
+import signal
 import tempfile
+import time
 
 import pytest
 
@@ -28,6 +30,34 @@ def tiny_config(shield="nominal", episodes=4, **kw):
         buffer_capacity=500, **{"env.horizon": 20, "ddpg.batch_size": 16,
                                 "ddpg.actor_hidden": (16,), "ddpg.critic_hidden": (16,)})
     return cfg.override(**kw) if kw else cfg
+
+
+class _KillsItselfWhenCollected:
+    """An object whose finaliser sends this process a SIGTERM and waits for
+    the handler: Python prints and ignores an exception raised in ``__del__``."""
+
+    def __del__(self):
+        os.kill(os.getpid(), signal.SIGTERM)
+        for _ in range(500):  # the handler runs at one of these bytecodes
+            time.sleep(0.01)
+
+
+@pytest.fixture
+def swallowed_sigterm():
+    """The CLI's signal handlers installed, and one SIGTERM received inside a
+    finaliser, where its exception is lost; the handlers are restored after."""
+    from dsrl_jax.experiment import interrupts
+
+    previous = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
+    interrupts.interrupt_on_sigterm()
+    try:
+        obj = _KillsItselfWhenCollected()
+        del obj  # the only reference: __del__ runs here, and its exception is swallowed
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous[0])
+        signal.signal(signal.SIGINT, previous[1])
+        interrupts._PENDING.clear()
 
 
 @pytest.fixture(scope="session")

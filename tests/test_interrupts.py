@@ -27,6 +27,20 @@ def test_sigterm_raises_terminated_a_keyboard_interrupt():
         signal.signal(signal.SIGTERM, previous)
 
 
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+def test_a_sigterm_swallowed_in_a_finaliser_is_raised_again(swallowed_sigterm):
+    """The handler's raise is lost (the fixture's ``__del__`` got it), yet the
+    signal is kept: `raise_pending` raises it until it becomes an exit code."""
+    with pytest.raises(interrupts.Terminated) as info:
+        interrupts.raise_pending()
+    assert interrupts.exit_code(info.value) == 143
+    interrupts.raise_pending()  # handled: nothing left to raise
+
+
+def test_no_signal_no_pending_interrupt():
+    interrupts.raise_pending()
+
+
 def _alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)

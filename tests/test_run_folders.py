@@ -85,6 +85,19 @@ def test_a_signal_during_the_first_compile_exits_143_with_a_way_on(tmp_path):
     assert len(runner.read_metrics(out)) == 2
 
 
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+def test_a_sigterm_lost_in_a_finaliser_still_stops_the_run(swallowed_sigterm, tmp_path,
+                                                           capsys):
+    """A SIGTERM whose exception Python swallowed (it landed in a ``__del__``,
+    as it can while JAX traces) stops the run before its first chunk: exit
+    143 and the way on, never a run that trains to the end and exits 0."""
+    out = tmp_path / "lost"
+    assert cli.main(["train", "--out", str(out), *TINY]) == 143
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    assert f"--resume {out} trains it from episode 0" in last
+    assert not runner.recover_checkpoint(out)  # stopped before its first chunk
+
+
 def test_a_held_lock_refuses_train_resume_and_force(finished, tmp_path, capsys):
     run_dir = copy_run(finished, tmp_path / "held")
     lock = runner._FolderLock(run_dir)

@@ -21,20 +21,48 @@ class Terminated(KeyboardInterrupt):
     """A SIGTERM, raised where Ctrl-C's KeyboardInterrupt would be."""
 
 
+# The interrupt a handler below raised, kept until it is turned into an exit
+# code. The handler runs in the main thread at its next bytecode, wherever
+# that is; inside a finaliser (``__del__``, a weakref callback: JAX runs many
+# while it traces) Python prints the exception and carries on, so the raise
+# alone can be lost. `raise_pending` raises it again at a safe point.
+_PENDING: list[KeyboardInterrupt] = []
+
+
 def _raise_terminated(signum, frame):
-    raise Terminated(f"signal {signum}")
+    _PENDING[:] = [Terminated(f"signal {signum}")]
+    raise _PENDING[0]
+
+
+def _raise_interrupt(signum, frame):
+    _PENDING[:] = [KeyboardInterrupt()]
+    raise _PENDING[0]
 
 
 def interrupt_on_sigterm() -> None:
-    """Make SIGTERM raise ``Terminated`` in the main thread (call from main)."""
+    """Make SIGTERM raise ``Terminated`` in the main thread (call from main),
+    and keep it, and a Ctrl-C under Python's default handler, for
+    `raise_pending`."""
     signal.signal(signal.SIGTERM, _raise_terminated)
+    if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+        signal.signal(signal.SIGINT, _raise_interrupt)
+
+
+def raise_pending() -> None:
+    """Raise the interrupt the handlers received, if one has not yet become an
+    exit code (`exit_code`): a long loop calls this between its steps, so an
+    interrupt swallowed in a finaliser still stops it."""
+    if _PENDING:
+        raise _PENDING[0]
 
 
 EXIT_CODES = (130, 143)  # Ctrl-C, SIGTERM: the shells' 128 + signal number
 
 
 def exit_code(exc: KeyboardInterrupt) -> int:
-    """130 for Ctrl-C, 143 for SIGTERM."""
+    """130 for Ctrl-C, 143 for SIGTERM; the interrupt is handled from here on
+    (`raise_pending` forgets it)."""
+    _PENDING.clear()
     return EXIT_CODES[1] if isinstance(exc, Terminated) else EXIT_CODES[0]
 
 

@@ -25,7 +25,7 @@ from tqdm.auto import tqdm
 
 from dsrl_jax import train
 from dsrl_jax.configs import Config
-from dsrl_jax.experiment import plots, records
+from dsrl_jax.experiment import interrupts, plots, records
 from dsrl_jax.experiment.machine import describe
 from dsrl_jax.experiment.records import METRIC_COLUMNS, read_metrics  # noqa: F401 (API)
 from dsrl_jax.policy import save_policy
@@ -403,6 +403,7 @@ def _run(config, run_dir, seeds, base_seed, resume, progress, log, aside, progre
         while done < config.episodes:
             length = min(config.chunk_episodes, config.episodes - done)
             fn = executable(length)
+            interrupts.raise_pending()  # one swallowed while tracing, or in the last chunk's Python
             t = time.perf_counter()
             new_state, metrics = fn(state, jnp.int32(done))
             metrics = jax.device_get(metrics)
