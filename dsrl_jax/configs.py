@@ -23,7 +23,7 @@ from dsrl_jax.validate import check_fields
 # migrated step by step where ``MIGRATIONS`` says what the newer fields meant
 # under the older code; any other version is refused (its run was made by
 # other code), never silently reinterpreted.
-SCHEMA_VERSION = 4
+SCHEMA_VERSION = 5
 
 
 def _from_schema_2(data: dict) -> dict:
@@ -43,8 +43,14 @@ def _from_schema_3(data: dict) -> dict:
     return {**data, "omega_cvar": 1.0}
 
 
+def _from_schema_4(data: dict) -> dict:
+    """Schema 5 added ``train_shift``; before, training episodes drew their
+    disturbance from the prior alone (0)."""
+    return {**data, "train_shift": 0.0}
+
+
 # version -> the function that turns a stored dict of that version into the next.
-MIGRATIONS = {2: _from_schema_2, 3: _from_schema_3}
+MIGRATIONS = {2: _from_schema_2, 3: _from_schema_3, 4: _from_schema_4}
 # A replay buffer larger than this per seed is refused before compiling, with
 # its size in the message, rather than failing in the allocator.
 MAX_BUFFER_GIB = 8
@@ -82,6 +88,12 @@ class Config:
         omega_normalize: normalised-gradient ascent (see ``dro.ascent_step``).
         eval_episodes: deterministic evaluation rollouts per training episode
             (their success and violations are the run's reported figures).
+        train_shift: the training plants' spread of mean shifts, as a share
+            of rho: each training episode adds to its prior draw a shift drawn
+            uniformly from the ball of radius ``train_shift * rho`` on the
+            env's ``shift_dims`` (0: the prior alone, as in the paper). The
+            ball is the designer's; a policy that never met a force of that
+            size cannot have learned to hold against one.
     """
 
     env: str = "dubins1"
@@ -100,6 +112,7 @@ class Config:
     omega_cvar: float = 1.0
     omega_normalize: bool = True
     eval_episodes: int = 1
+    train_shift: float = 0.0
 
     def __post_init__(self):
         check_fields(self)
@@ -123,6 +136,9 @@ class Config:
         if self.omega_cvar < 1.0 and self.omega_objective != "slack":
             raise ValueError(f"omega_cvar {self.omega_cvar} applies to the slack objective "
                              f"only, not {self.omega_objective!r}")
+        if not (math.isfinite(self.train_shift) and self.train_shift >= 0):
+            raise ValueError(f"train_shift (a share of rho) must be finite and >= 0, got "
+                             f"{self.train_shift}")
         if self.omega_steps < 0:
             raise ValueError(f"omega_steps must be >= 0, got {self.omega_steps}")
         env = self.make_env()

@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from dsrl_jax import dro, rollout
+from dsrl_jax import ball, dro, rollout
 from dsrl_jax import hyper as hyper_lib
 from dsrl_jax import shield as shield_lib
 from dsrl_jax.buffer import BufferState, Transition, buffer_add, buffer_init, buffer_sample
@@ -94,8 +94,13 @@ def make_train_fns(config: Config) -> TrainFns:
         nonlocal metric_shape
         key, k_reset, k_steps, k_eval, k_omega = jax.random.split(state.key, 5)
         env_state = env.reset(k_reset)
-        omega0 = env_state.info["disturbance"]
         omega_hat, hyper = state.omega, state.hyper
+        if config.train_shift > 0:  # a key of its own, so runs without it keep their streams
+            shift = ball.sample_in_ball(jax.random.fold_in(k_reset, 1), jnp.zeros_like(center),
+                                        config.train_shift * hyper.rho, env.config.shift_dims)
+            env_state = env_state.replace(
+                info={**env_state.info, "disturbance": env_state.info["disturbance"] + shift})
+        omega0 = env_state.info["disturbance"]
         params = hyper.shield_params(config.shield)
         shield_fn = shield_lib.make_shield_fn(env, omega_hat, params)
         if metric_shape is None:

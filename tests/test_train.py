@@ -439,3 +439,26 @@ def test_summary_counts_violations_over_the_whole_run(tiny, tmp_path):
     from dsrl_jax.experiment.machine import describe
 
     assert summary["machine"] == describe()
+
+
+def test_train_shift_draws_each_episode_a_mean_shift_from_the_ball(tiny):
+    """With the prior's spread at 0, a training episode's disturbance is its
+    shift alone: one per episode (constant over its steps), of norm at most
+    rho, on the env's shift_dims only, and not the same twice."""
+    cfg = tiny("nominal", episodes=4, train_shift=1.0,
+               **{"env.disturbance_std": (0.0, 0.0, 0.0)})
+    state, _ = jax.jit(train.make_train(cfg))(jax.random.PRNGKey(3))
+    size = int(state.buffer.size)
+    w = np.asarray(state.buffer.data.omega0[:size]).reshape(4, cfg.env_config.horizon, 3)
+    assert np.all(w == w[:, :1])  # held over each episode
+    per_episode = w[:, 0]
+    assert np.all(per_episode[:, 2] == 0.0)  # heading rate: not a shift dim
+    norms = np.linalg.norm(per_episode, axis=1)
+    assert np.all(norms <= cfg.rho * (1 + 1e-6)) and np.all(norms > 0)
+    assert len(np.unique(per_episode[:, 0])) == 4
+
+
+def test_train_shift_must_be_a_finite_share_of_rho(tiny):
+    for bad in (-0.1, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="train_shift"):
+            tiny(train_shift=bad)
