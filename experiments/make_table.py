@@ -386,6 +386,65 @@ def robust_reach(diag: dict) -> str:
     return "\n".join(out) + "\n"
 
 
+def robust_variants_markers(env: str) -> tuple[str, str]:
+    return f"<!-- robust_variants_{env}:start -->", f"<!-- robust_variants_{env}:end -->"
+
+
+# Records of `robust` trained beside the comparison's defaults (each a folder of
+# docs/results/ holding <env>/ with config.json, summary.json and eval-<shift>.json).
+ROBUST_VARIANTS = ("robust-kappa2", "robust-train-shift")
+VARIANT_SHIFTS = (("nominal", "no shift"), ("adversarial", "worst of 16 forces"),
+                  ("refined", "refined adversary"))
+
+
+def _setting(config: dict) -> str:
+    kappa = config["env_config"]["kappa"]
+    kappa = tuple(kappa) if isinstance(kappa, list) else (kappa,)
+    text = f"κ = ({', '.join(f'{k:g}' for k in kappa)}), {config['episodes']} episodes"
+    shift = config.get("train_shift", 0.0)
+    return text + (f", train_shift {shift:g}" if shift else "")
+
+
+def _variant_row(setting: str, summary: dict, evals: dict) -> str:
+    cells = [setting, _pct(summary["success_rate"]["mean"])]
+    for key, _ in VARIANT_SHIFTS:
+        ev = evals.get(key)
+        cells.append("—" if ev is None else f"{_pct(ev['pooled']['violation_rate'])} / "
+                     f"{_pct(ev['pooled']['success_rate'])}")
+    adv = evals.get("adversarial")
+    cells.append("—" if adv is None else
+                 ", ".join(_pct(s["success_rate"]) for s in adv["per_seed"]))
+    return "| " + " | ".join(cells) + " |"
+
+
+def robust_variants(env: str, res: dict | None, root: Path | None = None) -> str | None:
+    """`robust` at the comparison's defaults beside its committed variants
+    (None when ``env`` has no variant; ``root`` defaults to the committed records)."""
+    root = COMMITTED if root is None else root
+    folders = [root / name / env for name in ROBUST_VARIANTS if (root / name / env).is_dir()]
+    if not folders:
+        return None
+    head = (["setting", "final-window success"]
+            + [f"{name}: violations / success" for _, name in VARIANT_SHIFTS]
+            + ["success per seed, worst of 16 forces"])
+    out = [f"`robust` on `{env}`, 5 seeds, 32 evaluation episodes per seed and shift "
+           "(the comparison's run, then the records in "
+           + ", ".join(f"[results/{f.parent.name}](results/{f.parent.name}/README.md)"
+                       for f in folders) + "):", "",
+           "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    if res is not None and "robust" in res["modes"]:
+        mode = res["modes"]["robust"]
+        out.append(_variant_row(_setting(res["config"]) + " (the comparison)", mode["train"],
+                                mode["eval"]))
+    for folder in folders:
+        evals = {key: json.loads((folder / f"eval-{key}.json").read_text())
+                 for key, _ in VARIANT_SHIFTS if (folder / f"eval-{key}.json").exists()}
+        config = json.loads((folder / "config.json").read_text())
+        out.append(_variant_row(_setting(config), json.loads(
+            (folder / "summary.json").read_text()), evals))
+    return "\n".join(out) + "\n"
+
+
 def _has_seeds(res) -> bool:
     """Whether a comparison carries the per-seed records its per-seed block needs."""
     modes = [res["modes"][m] for m in SHIELDED if m in res["modes"]]
@@ -401,6 +460,11 @@ def doc_blocks(results) -> dict[tuple[str, str], str]:
     for res in results:
         if _has_seeds(res):
             blocks[seeds_markers(res["env"])] = per_seed(res)
+    by_env = {res["env"]: res for res in results}
+    for env in ENVS:
+        variants = robust_variants(env, by_env.get(env))
+        if variants is not None:
+            blocks[robust_variants_markers(env)] = variants
     for env in ENVS:  # a hand-made controller: no trained run it could be stale against
         reach = COMMITTED / f"diagnose_robust_reach_{env}.json"
         if reach.exists():

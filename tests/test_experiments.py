@@ -255,3 +255,37 @@ def test_settling_offset_of_a_memoryless_pd_controller_is_force_over_gain():
     m = settle(env, pd, force, ShieldParams(mode="none", kappa=(1.0, 1.0)), x0, force, 400)
     assert float(m["tail_distance"]) == pytest.approx(0.5 / gain, abs=5e-3)
     assert float(m["tail_speed"]) < 1e-3
+
+
+def test_robust_variants_table_reads_each_record_beside_the_comparison(tmp_path, monkeypatch):
+    _paths(monkeypatch, tmp_path)
+    res = _full_comparison(env="dubins2")
+    res["config"] = {"episodes": 300, "env_config": {"kappa": [1.0, 1.0]}}
+    assert make_table.robust_variants("dubins2", res) is None  # no record committed
+    folder = tmp_path / "committed" / "robust-train-shift" / "dubins2"
+    folder.mkdir(parents=True)
+    (folder / "config.json").write_text(json.dumps(
+        {"episodes": 900, "train_shift": 1.0, "env_config": {"kappa": [2.0, 2.0]}}))
+    (folder / "summary.json").write_text(json.dumps({"success_rate": {"mean": 0.75}}))
+    for key, (viol, succ) in {"nominal": (0.0, 0.5), "adversarial": (0.0, 0.25)}.items():
+        ev = {"pooled": {"violation_rate": viol, "success_rate": succ},
+              "per_seed": [{"success_rate": succ + d} for d in (-0.25, 0.25)]}
+        (folder / f"eval-{key}.json").write_text(json.dumps(ev))
+    def ev(succ):
+        return {"pooled": {"violation_rate": 0.0, "success_rate": succ},
+                "per_seed": [{"seed": i, "direction": [1.0, 0.0, 0.0], "violation_rate": 0.0,
+                              "success_rate": succ + d, "episodes": 32}
+                             for i, d in enumerate((-0.25, 0.25))]}
+
+    robust = res["modes"]["robust"]
+    robust["train"]["success_rate"]["mean"] = 0.1
+    for key, succ in (("nominal", 0.25), ("adversarial", 0.5)):
+        robust["eval"][key]["pooled"] |= ev(succ)["pooled"]
+        robust["eval"][key]["per_seed"] = ev(succ)["per_seed"]
+    block = make_table.robust_variants("dubins2", res)
+    rows = [line for line in block.splitlines() if line.startswith("| κ")]
+    assert rows == ["| κ = (1, 1), 300 episodes (the comparison) | 10% | 0% / 25% | 0% / 50% "
+                    "| — | 25%, 75% |",
+                    "| κ = (2, 2), 900 episodes, train_shift 1 | 75% | 0% / 50% | 0% / 25% "
+                    "| — | 0%, 50% |"]
+    assert make_table.robust_variants_markers("dubins2") in make_table.doc_blocks([res])
