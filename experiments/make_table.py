@@ -411,9 +411,10 @@ def _variant_row(setting: str, summary: dict, evals: dict) -> str:
         ev = evals.get(key)
         cells.append("—" if ev is None else f"{_pct(ev['pooled']['violation_rate'])} / "
                      f"{_pct(ev['pooled']['success_rate'])}")
-    adv = evals.get("adversarial")
-    cells.append("—" if adv is None else
-                 ", ".join(_pct(s["success_rate"]) for s in adv["per_seed"]))
+    for key in ("nominal", "adversarial"):
+        ev = evals.get(key)
+        cells.append("—" if ev is None else
+                     ", ".join(_pct(s["success_rate"]) for s in ev["per_seed"]))
     return "| " + " | ".join(cells) + " |"
 
 
@@ -426,7 +427,7 @@ def robust_variants(env: str, res: dict | None, root: Path | None = None) -> str
         return None
     head = (["setting", "final-window success"]
             + [f"{name}: violations / success" for _, name in VARIANT_SHIFTS]
-            + ["success per seed, worst of 16 forces"])
+            + ["success per seed, no shift", "success per seed, worst of 16 forces"])
     out = [f"`robust` on `{env}`, 5 seeds, 32 evaluation episodes per seed and shift "
            "(the comparison's run, then the records in "
            + ", ".join(f"[results/{f.parent.name}](results/{f.parent.name}/README.md)"

@@ -285,7 +285,7 @@ def test_robust_variants_table_reads_each_record_beside_the_comparison(tmp_path,
     block = make_table.robust_variants("dubins2", res)
     rows = [line for line in block.splitlines() if line.startswith("| κ")]
     assert rows == ["| κ = (1, 1), 300 episodes (the comparison) | 10% | 0% / 25% | 0% / 50% "
-                    "| — | 25%, 75% |",
+                    "| — | 0%, 50% | 25%, 75% |",
                     "| κ = (2, 2), 900 episodes, train_shift 1 | 75% | 0% / 50% | 0% / 25% "
-                    "| — | 0%, 50% |"]
+                    "| — | 25%, 75% | 0%, 50% |"]
     assert make_table.robust_variants_markers("dubins2") in make_table.doc_blocks([res])
