@@ -71,7 +71,8 @@ def tiny():
 # no worker is still in a long module when the other has run out. Unnamed
 # modules follow in file order.
 LONGEST_FIRST = ("test_training_slow.py", "test_train.py", "test_qp.py", "test_brax.py",
-                 "test_probe.py", "test_cbf.py", "test_evaluate.py", "test_run_folders.py")
+                 "test_probe.py", "test_cbf.py", "test_evaluate.py", "test_run_folders.py",
+                 "test_processes.py")
 
 
 def pytest_collection_modifyitems(config, items):

@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 from dsrl_jax import configs, envs, evaluate, hyper
-from dsrl_jax.experiment import compare, grid, interrupts, runner, xla_cache
+from dsrl_jax.experiment import compare, grid, interrupts, processes, runner, xla_cache
 from dsrl_jax.policy import PolicyFileError
 from dsrl_jax.shield import MODES
 
@@ -113,6 +113,9 @@ def _train(args) -> int:
         checkpoint_seconds=args.checkpoint_every))
     if code is not None:
         return code
+    if summary is None:  # another process of a multi-process run: the main one reports
+        print(f"process {processes.index()}: trained its seeds; process 0 wrote {run_dir}")
+        return 0
     print(f"{run_dir}: success {summary['success_rate']['mean']:.2f} "
           f"violation rate {summary['violation_rate']['mean']:.3f} "
           f"return {summary['return']['mean']:.1f} "
@@ -238,6 +241,13 @@ def parser() -> argparse.ArgumentParser:
                             f"{runner.CHECKPOINT_SECONDS:g}; 0: after every chunk)")
         t.add_argument("--set", nargs="*", action="extend", default=[], metavar="FIELD=VALUE",
                        help="config overrides, e.g. ddpg.actor_lr=3e-4 env.dt=0.02")
+        t.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                       help="train across processes (jax.distributed): process 0's address; "
+                            "every process runs the same command with its --process-id")
+        t.add_argument("--num-processes", type=int, default=None, metavar="N",
+                       help="processes of a multi-process run")
+        t.add_argument("--process-id", type=int, default=None, metavar="I",
+                       help="this process's index, 0 to N-1 (0 writes the run folder)")
         t.set_defaults(func=_train, default_seeds=default_seeds)
         if name == "sweep":
             t.add_argument("--grid", nargs="*", action="extend", default=None,
@@ -280,8 +290,34 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
+def _join_processes(args) -> None:
+    """Join a multi-process run when --coordinator, --num-processes and
+    --process-id are given (all three or none)."""
+    given = [getattr(args, k, None) for k in ("coordinator", "num_processes", "process_id")]
+    if all(v is None for v in given):
+        return
+    if any(v is None for v in given):
+        raise UsageError("a multi-process run needs --coordinator, --num-processes and "
+                         "--process-id together")
+    coordinator, n, i = given
+    host, _, port = coordinator.rpartition(":")
+    if not host or not port.isdigit():
+        raise UsageError(f"--coordinator must be HOST:PORT, got {coordinator!r}")
+    if n < 1 or not 0 <= i < n:
+        raise UsageError(f"--num-processes must be >= 1 and --process-id in [0, {n}), got "
+                         f"{n} and {i}")
+    if getattr(args, "grid", None) is not None:
+        raise UsageError("--grid sweeps run in one process; drop --coordinator")
+    processes.initialize(coordinator, n, i)
+
+
 def main(argv=None) -> int:
     args = parser().parse_args(argv)
+    try:
+        _join_processes(args)
+    except UsageError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     if argv is None:  # run as a program: SIGTERM stops it like Ctrl-C (exit 143)
         interrupts.interrupt_on_sigterm()
         xla_cache.enable()

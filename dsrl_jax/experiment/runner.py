@@ -25,7 +25,7 @@ from tqdm.auto import tqdm
 
 from dsrl_jax import train
 from dsrl_jax.configs import Config
-from dsrl_jax.experiment import interrupts, plots, records
+from dsrl_jax.experiment import interrupts, plots, processes, records
 from dsrl_jax.experiment.machine import describe
 from dsrl_jax.experiment.records import METRIC_COLUMNS, read_metrics  # noqa: F401 (API)
 from dsrl_jax.policy import save_policy
@@ -53,13 +53,24 @@ def seed_keys(base_seed: int, seeds: int) -> jax.Array:
 
 
 def _shard_over_seeds(tree, seeds: int):
-    """Put the seed axis across devices when there are several (else a no-op)."""
+    """Put the seed axis across devices when there are several (else a no-op);
+    across processes, the devices of all of them (``processes``)."""
     devices = jax.devices()
     if len(devices) < 2 or seeds % len(devices):
         return tree
     mesh = jax.sharding.Mesh(np.array(devices), ("seed",))
     sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("seed"))
-    return jax.device_put(tree, sharding)
+    return processes.put_sharded(tree, sharding)
+
+
+def _check_processes(runs: int) -> None:
+    """Across processes every run must have a device of its own block: a
+    seed count the devices do not divide would be computed whole on every
+    process."""
+    devices = jax.device_count()
+    if runs % devices:
+        raise RunError(f"{runs} runs do not split evenly over the {devices} devices of "
+                       f"{processes.count()} processes; pass a multiple of {devices} seeds")
 
 
 def _complete(ckpt: Path) -> bool:
@@ -300,14 +311,29 @@ def run(config: Config, run_dir, seeds: int = 3, base_seed: int = 0, resume: boo
     ``--resume run_dir``).
     """
     run_dir = Path(run_dir)
-    _check_out_path(run_dir)
-    if resume and not run_dir.is_dir():
-        raise RunError(f"cannot resume: {run_dir} does not exist")
+    if not processes.is_main():
+        return _follow(config, run_dir, seeds, base_seed, resume, hypers, checkpoint_seconds)
+    try:
+        _check_out_path(run_dir)
+        if resume and not run_dir.is_dir():
+            raise RunError(f"cannot resume: {run_dir} does not exist")
+    except RunError:
+        processes.main_decides(False)
+        raise
     created = not run_dir.exists()
-    lock = _FolderLock(run_dir)
+    try:
+        lock = _FolderLock(run_dir)
+    except RunError:
+        processes.main_decides(False)
+        raise
     aside = None
     try:
-        config, aside = _prepare_folder(run_dir, config, resume, force)
+        try:
+            config, aside = _prepare_folder(run_dir, config, resume, force)
+        except BaseException:
+            processes.main_decides(False)  # the other processes stop too
+            raise
+        processes.main_decides(True)
         if aside is not None:  # the held lock moved with the old folder
             lock.release()
             lock = _FolderLock(run_dir)
@@ -327,6 +353,16 @@ def run(config: Config, run_dir, seeds: int = 3, base_seed: int = 0, resume: boo
         lock.release()
 
 
+def _follow(config, run_dir, seeds, base_seed, resume, hypers, checkpoint_seconds):
+    """A process other than the main one: it trains its block of seeds in the
+    same loop, with the main process's config, and writes nothing."""
+    if not processes.main_decides(False):
+        raise RunError(f"the main process refused {run_dir} (its message says why)")
+    _run(config, run_dir, seeds, base_seed, resume, False, lambda *_: None, None,
+         lambda *_: None, hypers, checkpoint_seconds)
+    return None
+
+
 def _points(hypers) -> int:
     return 1 if hypers is None else int(jax.tree.leaves(hypers)[0].shape[0])
 
@@ -335,7 +371,11 @@ def _run(config, run_dir, seeds, base_seed, resume, progress, log, aside, progre
          checkpoint_seconds):
     meta_path = run_dir / "run.json"
     points = _points(hypers)
-    if resume:
+    main = processes.is_main()
+    # The other processes take the main one's config (from its folder on --resume).
+    mine = config.to_json() if config is not None else "{}"  # None: a follower's --resume
+    config = Config.from_dict(json.loads(processes.main_text(mine)))
+    if resume and main:
         meta = _read_json(meta_path, ("seeds", "base_seed"))
         seeds, base_seed = meta["seeds"], meta["base_seed"]
         if not (isinstance(seeds, int) and seeds >= 1 and isinstance(base_seed, int)):
@@ -348,9 +388,12 @@ def _run(config, run_dir, seeds, base_seed, resume, progress, log, aside, progre
         problem = records.metrics_problem(run_dir, required=recover_checkpoint(run_dir))
         if problem:
             raise RunError(problem)
-    else:
+    elif main:
         meta = {"seeds": seeds, "base_seed": base_seed}
         meta_path.write_text(json.dumps(meta if hypers is None else {**meta, "points": points}))
+    seeds, base_seed = (int(v) for v in processes.main_value(np.asarray([seeds, base_seed])))
+    if processes.count() > 1:
+        _check_processes(seeds * points)
     fns = train.make_train_fns(config)
     chunk_fn = jax.jit(jax.vmap(fns.run_chunk, in_axes=(0, None, None)), static_argnums=2)
     keys = seed_keys(base_seed, seeds)
@@ -361,16 +404,23 @@ def _run(config, run_dir, seeds, base_seed, resume, progress, log, aside, progre
         state = jax.jit(jax.vmap(fns.init))(jnp.tile(keys, (points, 1)), flat)
     runs = points * seeds
     done, elapsed = 0, 0.0
-    if resume and recover_checkpoint(run_dir):
+    if resume and main and recover_checkpoint(run_dir):
         state, ck = load_checkpoint(run_dir, jax.device_get(state))
         done, elapsed = ck["episodes_done"], ck["train_seconds"]
         if done >= config.episodes and (run_dir / "summary.json").exists():
             log(f"{run_dir} has trained all {config.episodes} episodes; nothing to resume")
-            return _read_json(run_dir / "summary.json")
-        records.truncate_metrics(run_dir, done)
-    elif resume:  # stopped before its first checkpoint: start it from episode 0
+            done = -1  # tells the other processes
+        else:
+            records.truncate_metrics(run_dir, done)
+    elif resume and main:  # stopped before its first checkpoint: start it from episode 0
         log(f"{run_dir} has no checkpoint yet; training it from episode 0")
         records.truncate_metrics(run_dir, 0)
+    done, elapsed = processes.main_value(np.asarray([done, elapsed], np.float64))
+    done, elapsed = int(done), float(elapsed)
+    if done < 0:
+        return _read_json(run_dir / "summary.json") if main else None
+    if resume:  # the main process's checkpoint, on every process
+        state = processes.main_value(jax.device_get(state))
     state = _shard_over_seeds(state, runs)
     first_done = done
 
@@ -380,7 +430,7 @@ def _run(config, run_dir, seeds, base_seed, resume, progress, log, aside, progre
         nonlocal compile_seconds
         if length not in compiled:
             t = time.perf_counter()
-            compiled[length] = chunk_fn.lower(state, jnp.int32(0), length).compile()
+            compiled[length] = chunk_fn.lower(state, np.int32(0), length).compile()
             compile_seconds += time.perf_counter() - t
             _check_memory(compiled[length], config)
         return compiled[length]
@@ -393,7 +443,9 @@ def _run(config, run_dir, seeds, base_seed, resume, progress, log, aside, progre
 
     def save():
         nonlocal saved, last_save, aside
-        _save_checkpoint(run_dir, state, done, elapsed)
+        host = processes.to_host(state)  # every process takes part in the gather
+        if main:
+            _save_checkpoint(run_dir, host, done, elapsed)
         saved, last_save = done, time.monotonic()
         if aside is not None:  # the new run has a checkpoint: the old one can go
             shutil.rmtree(aside, ignore_errors=True)
@@ -405,26 +457,36 @@ def _run(config, run_dir, seeds, base_seed, resume, progress, log, aside, progre
             fn = executable(length)
             interrupts.raise_pending()  # one swallowed while tracing, or in the last chunk's Python
             t = time.perf_counter()
-            new_state, metrics = fn(state, jnp.int32(done))
-            metrics = jax.device_get(metrics)
+            new_state, metrics = fn(state, np.int32(done))
+            metrics = processes.to_host(metrics)
             dt = time.perf_counter() - t
             _check_finite(metrics, done)
             steps_per_s = runs * length * fns.env.horizon / dt
-            records.append_metrics(run_dir, records.metric_rows(metrics, done, steps_per_s))
+            if main:
+                records.append_metrics(run_dir, records.metric_rows(metrics, done, steps_per_s))
             # One statement (no interrupt lands inside it): the state, its
             # episode count and time move together, so an interrupt's save is
             # consistent; metrics rows past a save are dropped on --resume.
             state, elapsed, done = new_state, elapsed + dt, done + length
-            save_policy(run_dir, state.learner.actor_params, state.omega)
-            if done >= config.episodes or time.monotonic() - last_save >= checkpoint_seconds:
+            policy = processes.to_host((state.learner.actor_params, state.omega))
+            if main:
+                save_policy(run_dir, *policy)
+            if processes.main_decides(done >= config.episodes
+                                      or time.monotonic() - last_save >= checkpoint_seconds):
                 save()
-            progress_fn(done, {**metrics, "steps_per_s": steps_per_s})
+            if main:
+                progress_fn(done, {**metrics, "steps_per_s": steps_per_s})
     except KeyboardInterrupt:
         bar.close()
-        if done > saved:  # keep the last completed chunk
+        # Across processes an interrupt reaches each one at its own moment, so
+        # none can count on the others for a gather: the last periodic
+        # checkpoint is what resumes.
+        if done > saved and processes.count() == 1:  # keep the last completed chunk
             save()
         raise
     bar.close()
+    if not main:
+        return None
     loop_seconds = time.perf_counter() - loop_start - (compile_seconds - loop_compile)
     summary = summarise(run_dir, config, runs, compile_seconds, elapsed)
     if loop_seconds > 0 and done > first_done:

@@ -1,0 +1,81 @@
+"""One training across two JAX processes (jax.distributed over CPU collectives):
+the same per-seed numbers as one process, and clear refusals."""
+
+import csv
+import os
+import socket
+import subprocess
+import sys
+
+import pytest
+
+from dsrl_jax.experiment import cli
+
+# The probe's one-dimensional plant compiles quickest; 2 chunks of 2 episodes
+# pass a checkpoint and the policy file between chunks through the gathers.
+TINY = ["--env", "probe", "--shield", "nominal", "--quiet", "--set", "episodes=4",
+        "chunk_episodes=2", "warmup_steps=30", "buffer_capacity=500", "env.horizon=20",
+        "ddpg.batch_size=16", "ddpg.actor_hidden=(16,)", "ddpg.critic_hidden=(16,)"]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _train_across_two(out, seeds):
+    """Both processes' (exit code, stdout, stderr), process 0 first."""
+    port = _free_port()
+    procs = [subprocess.Popen(
+        [sys.executable, "-m", "dsrl_jax", "train", "--out", str(out), "--seeds", str(seeds),
+         *TINY, "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
+         "--process-id", str(i)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        for i in (0, 1)]
+    return [(p.wait(timeout=600), p.stdout.read(), p.stderr.read()) for p in procs]
+
+
+def _rows(run_dir):
+    """metrics.csv without its wall-clock column."""
+    with open(run_dir / "metrics.csv") as fh:
+        return [{k: v for k, v in r.items() if k != "steps_per_s"} for r in csv.DictReader(fh)]
+
+
+def test_two_processes_train_the_numbers_of_one_process_with_two_devices(tmp_path):
+    """Each process computes its own seed, process 0 writes the folder. The
+    reference is one process with two host devices: the same program split
+    the same way, so every metric agrees to the bit."""
+    results = _train_across_two(tmp_path / "two", seeds=2)
+    assert [rc for rc, _, _ in results] == [0, 0], results
+    assert "process 1: trained its seeds" in results[1][1]
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2"
+    subprocess.run([sys.executable, "-m", "dsrl_jax", "train", "--out", str(tmp_path / "one"),
+                    "--seeds", "2", *TINY], env=dict(os.environ, XLA_FLAGS=flags.strip()),
+                   check=True, capture_output=True)
+    two, one = _rows(tmp_path / "two"), _rows(tmp_path / "one")
+    assert len(two) == 8 and two == one
+    # Three seeds cannot be split over two devices: both processes refuse, exit 2.
+    results = _train_across_two(tmp_path / "three", seeds=3)
+    assert [rc for rc, _, _ in results] == [2, 2], results
+    assert all("multiple of 2 seeds" in err for _, _, err in results)
+
+
+@pytest.mark.parametrize("flags, match", [
+    (["--coordinator", "127.0.0.1:1"], "together"),
+    (["--coordinator", "nohost", "--num-processes", "2", "--process-id", "0"], "HOST:PORT"),
+    (["--coordinator", "127.0.0.1:1", "--num-processes", "2", "--process-id", "2"],
+     "--process-id in [0, 2)"),
+    (["--coordinator", "127.0.0.1:1", "--num-processes", "0", "--process-id", "0"],
+     "--num-processes must be >= 1"),
+])
+def test_bad_process_flags_exit_2_with_one_line(flags, match, capsys):
+    assert cli.main(["train", *flags]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and match in err, err
+
+
+def test_a_grid_sweep_refuses_processes(capsys):
+    argv = ["sweep", "--grid", "rho=0.1,0.2", "--coordinator", "127.0.0.1:1",
+            "--num-processes", "2", "--process-id", "0"]
+    assert cli.main(argv) == 2
+    assert "one process" in capsys.readouterr().err
