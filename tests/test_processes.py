@@ -3,9 +3,11 @@ the same per-seed numbers as one process, and clear refusals."""
 
 import csv
 import os
+import signal
 import socket
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -79,3 +81,27 @@ def test_a_grid_sweep_refuses_processes(capsys):
             "--num-processes", "2", "--process-id", "0"]
     assert cli.main(argv) == 2
     assert "one process" in capsys.readouterr().err
+
+
+def test_a_lost_process_stops_the_other_at_its_next_gather(tmp_path):
+    """kill -9 of process 1 mid-run: process 0 fails its next gather and
+    exits 1 at once with a line saying how to go on, never hanging in
+    jax.distributed's shutdown barrier (which waits for a heartbeat timeout)."""
+    port, out = _free_port(), tmp_path / "lost"
+    long = [a if a != "episodes=4" else "episodes=2000" for a in TINY]
+    procs = [subprocess.Popen(
+        [sys.executable, "-m", "dsrl_jax", "train", "--out", str(out), "--seeds", "2", *long,
+         "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", str(i)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for i in (0, 1)]
+    deadline = time.monotonic() + 300
+    while not (out / "metrics.csv").exists() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    procs[1].send_signal(signal.SIGKILL)
+    procs[1].wait(timeout=60)
+    killed = time.monotonic()
+    rc = procs[0].wait(timeout=120)
+    err = procs[0].stderr.read().strip().splitlines()
+    assert rc == 1, (rc, err[-3:])
+    assert "a process of this run stopped" in err[-1] and "--resume" in err[-1]
+    # A gather follows every chunk (milliseconds here); the heartbeat timeout is ~80 s.
+    assert time.monotonic() - killed < 30

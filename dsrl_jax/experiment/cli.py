@@ -88,6 +88,10 @@ def _training(start):
     except runner.TrainingDiverged as exc:
         print(f"error: {exc}", file=sys.stderr)
         return None, 1
+    except processes.ProcessLost as exc:
+        print(f"error: {exc}; --resume with the same --coordinator flags continues from the "
+              "last checkpoint", file=sys.stderr)
+        return None, 1
     except KeyboardInterrupt as exc:
         return None, interrupts.exit_code(exc)
 
@@ -331,6 +335,12 @@ def main(argv=None) -> int:
     except UsageError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    if argv is None and processes.count() > 1 and code != 0:
+        # jax.distributed's shutdown waits for every process at a barrier; one
+        # that is gone makes it hang until a heartbeat timeout, then abort.
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
     if argv is None and code in interrupts.EXIT_CODES:
         # An interrupt can land while XLA is compiling; tearing the
         # interpreter down with that compile's objects half built segfaults

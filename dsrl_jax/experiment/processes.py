@@ -16,9 +16,33 @@ With one process every function here is the single-process operation
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import numpy as np
 from jax.experimental import multihost_utils
+
+
+class ProcessLost(RuntimeError):
+    """A collective failed: another process of the run stopped or is unreachable."""
+
+
+def _collective(fn):
+    """Turn a failed collective (gloo reports a peer's reset connection as a
+    ValueError, the coordination service others) into ``ProcessLost``."""
+
+    @functools.wraps(fn)
+    def wrapped(*args):
+        if count() == 1:
+            return fn(*args)
+        try:
+            return fn(*args)
+        except Exception as exc:
+            first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+            raise ProcessLost(f"a process of this run stopped or cannot be reached ({first})") \
+                from None
+
+    return wrapped
 
 
 def initialize(coordinator: str, num_processes: int, process_id: int) -> None:
@@ -42,6 +66,7 @@ def is_main() -> bool:
     return jax.process_index() == 0
 
 
+@_collective
 def to_host(tree):
     """``tree``'s global value as numpy arrays, on every process."""
     if count() == 1:
@@ -49,6 +74,7 @@ def to_host(tree):
     return jax.tree.map(np.asarray, multihost_utils.process_allgather(tree, tiled=True))
 
 
+@_collective
 def main_decides(flag: bool) -> bool:
     """The main process's ``flag``, on every process."""
     if count() == 1:
@@ -56,12 +82,14 @@ def main_decides(flag: bool) -> bool:
     return bool(multihost_utils.broadcast_one_to_all(np.asarray(flag, np.bool_)))
 
 
+@_collective
 def barrier(name: str) -> None:
     """Wait until every process reached the barrier called ``name``."""
     if count() > 1:
         multihost_utils.sync_global_devices(name)
 
 
+@_collective
 def put_sharded(tree, sharding):
     """``tree`` (the same host value on every process) placed with ``sharding``;
     across processes each one keeps only its own devices' shards."""
@@ -72,6 +100,7 @@ def put_sharded(tree, sharding):
         lambda x: jax.make_array_from_callback(np.shape(x), sharding, lambda idx: x[idx]), host)
 
 
+@_collective
 def main_value(tree):
     """The main process's value of ``tree`` (numpy arrays of the same shapes
     on every process), on every process."""
