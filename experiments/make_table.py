@@ -393,14 +393,15 @@ def robust_variants_markers(env: str) -> tuple[str, str]:
 # Records of `robust` trained beside the comparison's defaults (each a folder of
 # docs/results/ holding <env>/ with config.json, summary.json and eval-<shift>.json).
 ROBUST_VARIANTS = ("robust-kappa2", "robust-train-shift")
-VARIANT_SHIFTS = (("nominal", "no shift"), ("adversarial", "worst of 16 forces"),
+VARIANT_SHIFTS = (("nominal", "no shift"), ("adversarial", "worst of 16 shifts"),
                   ("refined", "refined adversary"))
 
 
 def _setting(config: dict) -> str:
     kappa = config["env_config"]["kappa"]
     kappa = tuple(kappa) if isinstance(kappa, list) else (kappa,)
-    text = f"κ = ({', '.join(f'{k:g}' for k in kappa)}), {config['episodes']} episodes"
+    shown = f"{kappa[0]:g}" if len(kappa) == 1 else f"({', '.join(f'{k:g}' for k in kappa)})"
+    text = f"κ = {shown}, {config['episodes']} episodes"
     shift = config.get("train_shift", 0.0)
     return text + (f", train_shift {shift:g}" if shift else "")
 
@@ -427,7 +428,7 @@ def robust_variants(env: str, res: dict | None, root: Path | None = None) -> str
         return None
     head = (["setting", "final-window success"]
             + [f"{name}: violations / success" for _, name in VARIANT_SHIFTS]
-            + ["success per seed, no shift", "success per seed, worst of 16 forces"])
+            + ["success per seed, no shift", "success per seed, worst of 16 shifts"])
     out = [f"`robust` on `{env}`, 5 seeds, 32 evaluation episodes per seed and shift "
            "(the comparison's run, then the records in "
            + ", ".join(f"[results/{f.parent.name}](results/{f.parent.name}/README.md)"
