@@ -26,12 +26,14 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _train_across_two(out, seeds):
-    """Both processes' (exit code, stdout, stderr), process 0 first."""
+def _train_across_two(out, seeds, follower=None):
+    """Both processes' (exit code, stdout, stderr), process 0 first; ``follower``
+    replaces process 1's run arguments."""
     port = _free_port()
+    run = ["--out", str(out), "--seeds", str(seeds), *TINY]
     procs = [subprocess.Popen(
-        [sys.executable, "-m", "dsrl_jax", "train", "--out", str(out), "--seeds", str(seeds),
-         *TINY, "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
+        [sys.executable, "-m", "dsrl_jax", "train", *(follower if i and follower else run),
+         "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
          "--process-id", str(i)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         for i in (0, 1)]
     return [(p.wait(timeout=600), p.stdout.read(), p.stderr.read()) for p in procs]
@@ -60,6 +62,12 @@ def test_two_processes_train_the_numbers_of_one_process_with_two_devices(tmp_pat
     results = _train_across_two(tmp_path / "three", seeds=3)
     assert [rc for rc, _, _ in results] == [2, 2], results
     assert all("multiple of 2 seeds" in err for _, _, err in results)
+    # --resume on one process only would pair a broadcast with a gather: refused.
+    results = _train_across_two(tmp_path / "mixed", seeds=2,
+                                follower=["--resume", str(tmp_path / "two"), "--quiet"])
+    assert [rc for rc, _, _ in results] == [2, 2], results
+    assert "process 1 differs from process 0 in resume" in results[1][2]
+    assert "another process differs" in results[0][2]
 
 
 @pytest.mark.parametrize("flags, match", [
@@ -103,5 +111,5 @@ def test_a_lost_process_stops_the_other_at_its_next_gather(tmp_path):
     err = procs[0].stderr.read().strip().splitlines()
     assert rc == 1, (rc, err[-3:])
     assert "a process of this run stopped" in err[-1] and "--resume" in err[-1]
-    # A gather follows every chunk (milliseconds here); the heartbeat timeout is ~80 s.
+    # A gather follows every chunk (milliseconds here); the heartbeat timeout is 100 s.
     assert time.monotonic() - killed < 30

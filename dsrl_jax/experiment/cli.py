@@ -11,6 +11,7 @@ import ast
 import os
 import sys
 import time
+import traceback
 from pathlib import Path
 
 from dsrl_jax import configs, envs, evaluate, hyper
@@ -89,8 +90,8 @@ def _training(start):
         print(f"error: {exc}", file=sys.stderr)
         return None, 1
     except processes.ProcessLost as exc:
-        print(f"error: {exc}; --resume with the same --coordinator flags continues from the "
-              "last checkpoint", file=sys.stderr)
+        print(f"error: {exc}; the same command with --resume on every process continues from "
+              "the last checkpoint", file=sys.stderr)
         return None, 1
     except KeyboardInterrupt as exc:
         return None, interrupts.exit_code(exc)
@@ -310,7 +311,9 @@ def _join_processes(args) -> None:
     if n < 1 or not 0 <= i < n:
         raise UsageError(f"--num-processes must be >= 1 and --process-id in [0, {n}), got "
                          f"{n} and {i}")
-    if getattr(args, "grid", None) is not None:
+    grid_resume = args.command == "sweep" and args.resume and \
+        (Path(args.resume) / grid.GRID_FILE).exists()
+    if getattr(args, "grid", None) is not None or grid_resume:
         raise UsageError("--grid sweeps run in one process; drop --coordinator")
     processes.initialize(coordinator, n, i)
 
@@ -335,6 +338,15 @@ def main(argv=None) -> int:
     except UsageError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except BaseException:
+        if processes.count() == 1:
+            raise
+        # Leave at once: a process that waits in jax.distributed's shutdown
+        # barrier keeps the others waiting in their collectives.
+        traceback.print_exc()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(1)
     if argv is None and processes.count() > 1 and code != 0:
         # jax.distributed's shutdown waits for every process at a barrier; one
         # that is gone makes it hang until a heartbeat timeout, then abort.

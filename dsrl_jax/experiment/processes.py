@@ -27,9 +27,15 @@ class ProcessLost(RuntimeError):
     """A collective failed: another process of the run stopped or is unreachable."""
 
 
+def _lost(exc: Exception) -> bool:
+    """Whether ``exc`` is a collective's transport failing: jax's runtime error,
+    or the ValueError in which jax 0.9 wraps gloo's (``Gloo AllGather failed``)."""
+    return isinstance(exc, jax.errors.JaxRuntimeError) or (
+        isinstance(exc, ValueError) and "Gloo" in str(exc))
+
+
 def _collective(fn):
-    """Turn a failed collective (gloo reports a peer's reset connection as a
-    ValueError, the coordination service others) into ``ProcessLost``."""
+    """Turn a failed collective into ``ProcessLost``; any other error passes."""
 
     @functools.wraps(fn)
     def wrapped(*args):
@@ -38,9 +44,11 @@ def _collective(fn):
         try:
             return fn(*args)
         except Exception as exc:
+            if not _lost(exc):
+                raise
             first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
             raise ProcessLost(f"a process of this run stopped or cannot be reached ({first})") \
-                from None
+                from exc
 
     return wrapped
 
@@ -83,13 +91,13 @@ def main_decides(flag: bool) -> bool:
 
 
 @_collective
-def barrier(name: str) -> None:
-    """Wait until every process reached the barrier called ``name``."""
-    if count() > 1:
-        multihost_utils.sync_global_devices(name)
+def every(flag: bool) -> bool:
+    """Whether ``flag`` holds on every process (each passes its own)."""
+    if count() == 1:
+        return bool(flag)
+    return bool(np.all(np.asarray(multihost_utils.process_allgather(np.asarray(flag)))))
 
 
-@_collective
 def put_sharded(tree, sharding):
     """``tree`` (the same host value on every process) placed with ``sharding``;
     across processes each one keeps only its own devices' shards."""
@@ -101,12 +109,25 @@ def put_sharded(tree, sharding):
 
 
 @_collective
+def _main_bytes(data: np.ndarray) -> np.ndarray:
+    # broadcast_one_to_all sums the main's array with zeros from the others; on
+    # raw bytes that sum is exact (a float sum turns -0.0 into 0.0 and a 64-bit
+    # array, under 32-bit JAX, into a 32-bit one).
+    return np.asarray(multihost_utils.broadcast_one_to_all(data), np.uint8)
+
+
 def main_value(tree):
     """The main process's value of ``tree`` (numpy arrays of the same shapes
-    on every process), on every process."""
+    and dtypes on every process), on every process, bit for bit."""
     if count() == 1:
         return tree
-    return jax.tree.map(np.asarray, multihost_utils.broadcast_one_to_all(tree))
+
+    def one(x):
+        x = np.asarray(x)
+        flat = np.ascontiguousarray(x).reshape(-1)  # (ascontiguousarray makes 0-d arrays 1-d)
+        return _main_bytes(flat.view(np.uint8)).view(x.dtype).reshape(x.shape)
+
+    return jax.tree.map(one, tree)
 
 
 def main_text(text: str) -> str:
@@ -114,7 +135,7 @@ def main_text(text: str) -> str:
     if count() == 1:
         return text
     data = np.frombuffer(text.encode(), np.uint8)
-    size = int(main_value(np.asarray(data.size, np.int64)))
+    size = int(main_value(np.asarray(data.size, np.int32)))
     padded = np.zeros(size, np.uint8)
     padded[:min(size, data.size)] = data[:size]
     return bytes(main_value(padded)).decode()

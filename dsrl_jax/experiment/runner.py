@@ -367,15 +367,12 @@ def _points(hypers) -> int:
     return 1 if hypers is None else int(jax.tree.leaves(hypers)[0].shape[0])
 
 
-def _run(config, run_dir, seeds, base_seed, resume, progress, log, aside, progress_fn, hypers,
-         checkpoint_seconds):
+def _main_plan(config, run_dir, seeds, base_seed, resume, hypers) -> dict:
+    """What the main process reads from (or writes into) the folder before the
+    state exists: the config, the seeds and, on --resume, their checks."""
     meta_path = run_dir / "run.json"
     points = _points(hypers)
-    main = processes.is_main()
-    # The other processes take the main one's config (from its folder on --resume).
-    mine = config.to_json() if config is not None else "{}"  # None: a follower's --resume
-    config = Config.from_dict(json.loads(processes.main_text(mine)))
-    if resume and main:
+    if resume:
         meta = _read_json(meta_path, ("seeds", "base_seed"))
         seeds, base_seed = meta["seeds"], meta["base_seed"]
         if not (isinstance(seeds, int) and seeds >= 1 and isinstance(base_seed, int)):
@@ -388,10 +385,42 @@ def _run(config, run_dir, seeds, base_seed, resume, progress, log, aside, progre
         problem = records.metrics_problem(run_dir, required=recover_checkpoint(run_dir))
         if problem:
             raise RunError(problem)
-    elif main:
+    else:
         meta = {"seeds": seeds, "base_seed": base_seed}
         meta_path.write_text(json.dumps(meta if hypers is None else {**meta, "points": points}))
-    seeds, base_seed = (int(v) for v in processes.main_value(np.asarray([seeds, base_seed])))
+    return {"config": config.to_dict(), "seeds": seeds, "base_seed": base_seed,
+            "resume": resume, "points": points}
+
+
+def _shared(plan_of_main, mine: dict | None = None) -> dict:
+    """The main process's plan (a JSON object) on every process; a RunError on
+    every process when the main one refused (``{"error": ...}``) or when a
+    process's own ``mine`` entries differ from the main's."""
+    plan = json.loads(processes.main_text(json.dumps(plan_of_main)))
+    if "error" in plan:
+        raise RunError(plan["error"] if processes.is_main() else f"process 0: {plan['error']}")
+    differ = [k for k, v in (mine or {}).items() if plan[k] != v]
+    if not processes.every(not differ):
+        where = (f"process {processes.index()} differs from process 0 in {', '.join(differ)}"
+                 if differ else "another process differs from process 0")
+        raise RunError(f"every process of a run needs the same --resume and grid; {where}")
+    return plan
+
+
+def _run(config, run_dir, seeds, base_seed, resume, progress, log, aside, progress_fn, hypers,
+         checkpoint_seconds):
+    points = _points(hypers)
+    main = processes.is_main()
+    plan = {}
+    if main:
+        try:
+            plan = _main_plan(config, run_dir, seeds, base_seed, resume, hypers)
+        except RunError as exc:
+            plan = {"error": str(exc)}
+    # The other processes take the main one's config and seeds (from its folder on --resume).
+    plan = _shared(plan, {"resume": resume, "points": points})
+    config = Config.from_dict(plan["config"])
+    seeds, base_seed = plan["seeds"], plan["base_seed"]
     if processes.count() > 1:
         _check_processes(seeds * points)
     fns = train.make_train_fns(config)
@@ -403,23 +432,29 @@ def _run(config, run_dir, seeds, base_seed, resume, progress, log, aside, progre
         flat = jax.tree.map(lambda x: jnp.repeat(x, seeds, axis=0), hypers)
         state = jax.jit(jax.vmap(fns.init))(jnp.tile(keys, (points, 1)), flat)
     runs = points * seeds
-    done, elapsed = 0, 0.0
-    if resume and main and recover_checkpoint(run_dir):
-        state, ck = load_checkpoint(run_dir, jax.device_get(state))
-        done, elapsed = ck["episodes_done"], ck["train_seconds"]
-        if done >= config.episodes and (run_dir / "summary.json").exists():
-            log(f"{run_dir} has trained all {config.episodes} episodes; nothing to resume")
-            done = -1  # tells the other processes
-        else:
-            records.truncate_metrics(run_dir, done)
-    elif resume and main:  # stopped before its first checkpoint: start it from episode 0
-        log(f"{run_dir} has no checkpoint yet; training it from episode 0")
-        records.truncate_metrics(run_dir, 0)
-    done, elapsed = processes.main_value(np.asarray([done, elapsed], np.float64))
-    done, elapsed = int(done), float(elapsed)
-    if done < 0:
+    ck = {"done": 0, "elapsed": 0.0, "loaded": False}
+    if resume and main:
+        try:
+            if recover_checkpoint(run_dir):
+                state, meta = load_checkpoint(run_dir, jax.device_get(state))
+                ck = {"done": meta["episodes_done"], "elapsed": meta["train_seconds"],
+                      "loaded": True}
+                if ck["done"] >= config.episodes and (run_dir / "summary.json").exists():
+                    log(f"{run_dir} has trained all {config.episodes} episodes; nothing to "
+                        "resume")
+                    ck["finished"] = True
+                else:
+                    records.truncate_metrics(run_dir, ck["done"])
+            else:  # stopped before its first checkpoint: start it from episode 0
+                log(f"{run_dir} has no checkpoint yet; training it from episode 0")
+                records.truncate_metrics(run_dir, 0)
+        except RunError as exc:
+            ck = {"error": str(exc)}
+    ck = _shared(ck)
+    done, elapsed = int(ck["done"]), float(ck["elapsed"])
+    if ck.get("finished"):
         return _read_json(run_dir / "summary.json") if main else None
-    if resume:  # the main process's checkpoint, on every process
+    if ck["loaded"]:  # the main process's checkpoint, on every process
         state = processes.main_value(jax.device_get(state))
     state = _shard_over_seeds(state, runs)
     first_done = done
@@ -432,7 +467,10 @@ def _run(config, run_dir, seeds, base_seed, resume, progress, log, aside, progre
             t = time.perf_counter()
             compiled[length] = chunk_fn.lower(state, np.int32(0), length).compile()
             compile_seconds += time.perf_counter() - t
-            _check_memory(compiled[length], config)
+            problem = _memory_problem(compiled[length], config)
+            if not processes.every(problem is None):  # each process has its own memory
+                raise RunError(problem or "another process of this run refused its chunk: "
+                               "it needs more memory than that machine has")
         return compiled[length]
 
     bar = ProgressBar(config.episodes, done, progress)
@@ -485,15 +523,23 @@ def _run(config, run_dir, seeds, base_seed, resume, progress, log, aside, progre
             save()
         raise
     bar.close()
-    if not main:
+    if not main:  # the main process says whether it wrote the summary
+        if not processes.main_decides(False):
+            raise RunError("process 0 could not write the run's summary (its message says why)")
         return None
-    loop_seconds = time.perf_counter() - loop_start - (compile_seconds - loop_compile)
-    summary = summarise(run_dir, config, runs, compile_seconds, elapsed)
-    if loop_seconds > 0 and done > first_done:
-        # What the user gets: this call's trained steps over its loop's wall
-        # time (compiles excluded, checkpoints and records included).
-        summary["wall_steps_per_s"] = runs * (done - first_done) * fns.env.horizon / loop_seconds
-    (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    written = False
+    try:
+        loop_seconds = time.perf_counter() - loop_start - (compile_seconds - loop_compile)
+        summary = summarise(run_dir, config, runs, compile_seconds, elapsed)
+        if loop_seconds > 0 and done > first_done:
+            # What the user gets: this call's trained steps over its loop's wall
+            # time (compiles excluded, checkpoints and records included).
+            summary["wall_steps_per_s"] = (runs * (done - first_done) * fns.env.horizon
+                                           / loop_seconds)
+        (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+        written = True
+    finally:
+        processes.main_decides(written)
     try:
         plots.learning_curve(run_dir)
     except Exception as exc:  # plotting must never lose a finished run
@@ -529,23 +575,23 @@ def _physical_memory() -> int | None:
         return None
 
 
-def _check_memory(executable, config: Config) -> None:
-    """Refuse a chunk whose compiled program needs more memory than the
-    machine has (XLA's own count of its buffers), before it runs: the
-    episode scans keep per-step arrays, so a long ``env.horizon`` grows them
-    without bound, and running out of memory mid-chunk loses the chunk.
-    Without a count (jax returns None on backends that keep none) or a known
-    memory size there is nothing to compare, and the chunk runs."""
+def _memory_problem(executable, config: Config) -> str | None:
+    """Why a chunk's compiled program cannot run here: it needs more memory
+    than the machine has (XLA's own count of its buffers), found before it
+    runs: the episode scans keep per-step arrays, so a long ``env.horizon``
+    grows them without bound, and running out of memory mid-chunk loses the
+    chunk. Without a count (jax returns None on backends that keep none) or a
+    known memory size there is nothing to compare: None, and the chunk runs."""
     total, stats = _physical_memory(), executable.memory_analysis()
     if total is None or stats is None:
-        return
+        return None
     need = (stats.temp_size_in_bytes + stats.argument_size_in_bytes
             + stats.output_size_in_bytes - stats.alias_size_in_bytes)
-    if need > total:
-        raise RunError(f"one chunk needs {need / 2**30:.1f} GiB (env.horizon "
-                       f"{config.env_config.horizon}, buffer_capacity {config.buffer_capacity}, "
-                       f"chunk_episodes {config.chunk_episodes}, all seeds); this machine "
-                       f"has {total / 2**30:.1f} GiB")
+    if need <= total:
+        return None
+    return (f"one chunk needs {need / 2**30:.1f} GiB (env.horizon {config.env_config.horizon}, "
+            f"buffer_capacity {config.buffer_capacity}, chunk_episodes "
+            f"{config.chunk_episodes}, all seeds); this machine has {total / 2**30:.1f} GiB")
 
 
 def _check_finite(metrics, first_episode: int) -> None:
