@@ -26,11 +26,12 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _train_across_two(out, seeds, follower=None):
-    """Both processes' (exit code, stdout, stderr), process 0 first; ``follower``
-    replaces process 1's run arguments."""
+def _train_across_two(out, seeds, follower=None, run_args=None):
+    """Both processes' (exit code, stdout, stderr), process 0 first; ``run_args``
+    replaces the run arguments of both, ``follower`` those of process 1."""
     port = _free_port()
-    run = ["--out", str(out), "--seeds", str(seeds), *TINY]
+    run = run_args if run_args is not None and run_args[0] == "--resume" else \
+        ["--out", str(out), "--seeds", str(seeds), *(run_args or TINY)]
     procs = [subprocess.Popen(
         [sys.executable, "-m", "dsrl_jax", "train", *(follower if i and follower else run),
          "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
@@ -58,6 +59,17 @@ def test_two_processes_train_the_numbers_of_one_process_with_two_devices(tmp_pat
                    check=True, capture_output=True)
     two, one = _rows(tmp_path / "two"), _rows(tmp_path / "one")
     assert len(two) == 8 and two == one
+    # --resume on both: process 1 gets the config and the checkpoint from process 0.
+    # A 2-episode run, its stored config then asking for 4, continues to the 4-episode
+    # run's numbers.
+    short = [a if a != "episodes=4" else "episodes=2" for a in TINY]
+    _train_across_two(tmp_path / "cont", seeds=2, follower=None, run_args=short)
+    stored = tmp_path / "cont" / "config.json"
+    stored.write_text(stored.read_text().replace('"episodes": 2,', '"episodes": 4,'))
+    resumed = _train_across_two(None, seeds=2, run_args=["--resume", str(tmp_path / "cont"),
+                                                         "--quiet"])
+    assert [rc for rc, _, _ in resumed] == [0, 0], resumed
+    assert _rows(tmp_path / "cont") == two
     # Three seeds cannot be split over two devices: both processes refuse, exit 2.
     results = _train_across_two(tmp_path / "three", seeds=3)
     assert [rc for rc, _, _ in results] == [2, 2], results
