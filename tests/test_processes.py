@@ -125,3 +125,26 @@ def test_a_lost_process_stops_the_other_at_its_next_gather(tmp_path):
     assert "a process of this run stopped" in err[-1] and "--resume" in err[-1]
     # A gather follows every chunk (milliseconds here); the heartbeat timeout is 100 s.
     assert time.monotonic() - killed < 30
+
+
+def test_a_sigterm_to_process_0_keeps_the_periodic_checkpoint_and_names_every_process(
+        tmp_path):
+    """SIGTERM to process 0 mid-run (checkpoints after every chunk): it exits
+    143 saying to resume on every process; process 1 loses its peer at its next
+    gather and exits 1; the folder keeps a checkpoint."""
+    port, out = _free_port(), tmp_path / "stopped"
+    long = [a if a != "episodes=4" else "episodes=2000" for a in TINY]
+    procs = [subprocess.Popen(
+        [sys.executable, "-m", "dsrl_jax", "train", "--out", str(out), "--seeds", "2", *long,
+         "--checkpoint-every", "0", "--coordinator", f"127.0.0.1:{port}", "--num-processes",
+         "2", "--process-id", str(i)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        text=True) for i in (0, 1)]
+    deadline = time.monotonic() + 300
+    while not (out / "checkpoint" / "meta.json").exists() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    procs[0].send_signal(signal.SIGTERM)
+    codes = [p.wait(timeout=120) for p in procs]
+    last = procs[0].stdout.read().strip().splitlines()[-1]
+    assert codes == [143, 1], (codes, last)
+    assert f"--resume {out} (on every process, with the same --coordinator flags)" in last
+    assert (out / "checkpoint" / "meta.json").exists()

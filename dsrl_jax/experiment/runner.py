@@ -271,7 +271,10 @@ def _report_interrupt(run_dir: Path, aside: Path | None, log, go_on: str | None 
     """One line saying what an interrupted run left and how to go on
     (``go_on``: the command that continues it, by default ``--resume DIR``)."""
     saved = _saved_episodes(run_dir)
-    go_on = go_on or f"--resume {run_dir}"
+    if go_on is None:
+        go_on = f"--resume {run_dir}" + (
+            " (on every process, with the same --coordinator flags)"
+            if processes.count() > 1 else "")
     if aside is not None:
         log(f"interrupted before the first checkpoint; the replaced run is back in {run_dir}")
     elif not (run_dir / "run.json").exists():
