@@ -82,12 +82,9 @@ def to_host(tree):
     return jax.tree.map(np.asarray, multihost_utils.process_allgather(tree, tiled=True))
 
 
-@_collective
 def main_decides(flag: bool) -> bool:
     """The main process's ``flag``, on every process."""
-    if count() == 1:
-        return bool(flag)
-    return bool(multihost_utils.broadcast_one_to_all(np.asarray(flag, np.bool_)))
+    return bool(main_value(np.asarray(flag, np.bool_)))
 
 
 @_collective
@@ -136,6 +133,5 @@ def main_text(text: str) -> str:
         return text
     data = np.frombuffer(text.encode(), np.uint8)
     size = int(main_value(np.asarray(data.size, np.int32)))
-    padded = np.zeros(size, np.uint8)
-    padded[:min(size, data.size)] = data[:size]
-    return bytes(main_value(padded)).decode()
+    mine = data if is_main() else np.zeros(size, np.uint8)  # the others only send zeros
+    return bytes(main_value(mine)).decode()

@@ -320,14 +320,10 @@ def run(config: Config, run_dir, seeds: int = 3, base_seed: int = 0, resume: boo
         _check_out_path(run_dir)
         if resume and not run_dir.is_dir():
             raise RunError(f"cannot resume: {run_dir} does not exist")
-    except RunError:
-        processes.main_decides(False)
-        raise
-    created = not run_dir.exists()
-    try:
+        created = not run_dir.exists()
         lock = _FolderLock(run_dir)
     except RunError:
-        processes.main_decides(False)
+        processes.main_decides(False)  # the other processes stop too
         raise
     aside = None
     try:
