@@ -54,7 +54,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from dsrl_jax import _qp_dual, _qp_kkt, _qp_one
+from dsrl_jax import _qp_dual, _qp_enum, _qp_kkt, _qp_one, _when_any
 
 __all__ = ["QPInfo", "solve"]
 
@@ -66,6 +66,11 @@ FAR = 1024
 # The feasibility certificate: feasible requires a_j u + b_j >= -CERT_EPS eps
 # (|a_j|_1 sigma + |b_j|) for every row (see `solve`).
 CERT_EPS = 2048
+# An enumerated candidate is accepted when its KKT residual (row violation,
+# negative multiplier, bound violation, in units of the unit-scale data) is
+# at most ENUM_EPS eps: twice the active-set method's 32 eps acceptance, so
+# that the answers it accepts are as accurate (see `_solve_rows`).
+ENUM_EPS = 64
 
 
 class QPInfo(NamedTuple):
@@ -109,18 +114,25 @@ def _all_last(x: jax.Array) -> jax.Array:
     return _qp_kkt.fold(jnp.logical_and, x, True)
 
 
-def _solve_rows(u_ref, A, b, lo, hi, e_row):
-    """k >= 2 forward pass on rows scaled by powers of two.
+class _Scaled(NamedTuple):
+    """The k >= 2 data in the units the methods work in (`_scale_rows`)."""
 
-    A, b are the raw rows times 2^-e_row (max-abs in [1/2, 1) per row, zero
-    rows zero). Multiplying a row by a power of two changes no rounding, so
-    every quantity below equals the one computed from the raw rows, only
-    without their overflow and underflow.
+    A: jax.Array      # rows with far satisfied rows dropped (scaled rows' units)
+    b: jax.Array
+    An: jax.Array     # unit rows (zero rows zero)
+    bn: jax.Array     # their offsets over sigma
+    inv_n: jax.Array  # 1 / |a_j| (a zero row: its scale)
+    sigma: jax.Array  # the data scale
+    A_w: jax.Array    # rows weighed as the least squares weighs them
+    b_w: jax.Array
+    inv_w: jax.Array
+    x0: jax.Array     # u_ref, lo, hi over sigma
+    lon: jax.Array
+    hin: jax.Array
 
-    Returns:
-        (u, lam, feasible, slack, sigma): lam and slack in the scaled rows'
-        units, sigma the data scale the tolerances are relative to.
-    """
+
+def _scale_rows(u_ref, A, b, lo, hi, e_row) -> _Scaled:
+    """Unit rows and unit-scale data for the k >= 2 methods (`_solve_rows`)."""
     k, m = A.shape
     dt = u_ref.dtype
     # The norms come from each a_j scaled once more to max-abs ~1, so that
@@ -151,10 +163,6 @@ def _solve_rows(u_ref, A, b, lo, hi, e_row):
     sigma = jnp.maximum(jnp.maximum(base, jnp.max(jnp.abs(b_dist))), jnp.finfo(dt).tiny)
     # Unit rows and unit-size data make the method's tolerances meaningful.
     An, bn = jnp.where(keep[:, None], A_hat * inv_hat[:, None], 0.0), b_dist / sigma
-    x0, lon, hin = u_ref / sigma, lo / sigma, hi / sigma
-    eye = jnp.eye(m, dtype=dt)
-    C = jnp.concatenate([An, eye, -eye])
-    steps = 4 * (k + 2 * m) + 8
     # The least-squares slack weighs the rows in their raw units, so it gets
     # the raw rows times one common power of two 2^-E: E = 0 while the largest
     # row's binade lies within 1/3 of the exponent range (then these are the
@@ -172,7 +180,24 @@ def _solve_rows(u_ref, A, b, lo, hi, e_row):
     # arrays, as the raw rows were, so that they round as they did.
     A, b, An, bn, inv_n, sigma, A_w, b_w = jax.lax.optimization_barrier(
         (A, b, An, bn, inv_n, sigma, A_w, b_w))
+    return _Scaled(A, b, An, bn, inv_n, sigma, A_w, b_w, inv_w, u_ref / sigma, lo / sigma,
+                   hi / sigma)
 
+
+def _active_set_rows(u_ref, A, b, lo, hi, e_row):
+    """k >= 2 by the Goldfarb-Idnani and Wolfe methods (`_qp_dual`), then a polish.
+
+    The general path (any k, m) and the fallback of the enumeration for
+    instances whose best candidate it cannot certify. Arguments and results
+    as `_solve_rows`.
+    """
+    k, m = A.shape
+    dt = u_ref.dtype
+    z = _scale_rows(u_ref, A, b, lo, hi, e_row)
+    A, b, An, bn, inv_n, sigma, A_w, b_w, inv_w, x0, lon, hin = z
+    eye = jnp.eye(m, dtype=dt)
+    C = jnp.concatenate([An, eye, -eye])
+    steps = 4 * (k + 2 * m) + 8
     tol = 64 * jnp.finfo(dt).eps
     # The tie-break set box ∩ {A u + b + s* >= 0} is a thin face. It is not
     # relaxed: the active-set method already accepts violations below 32 eps,
@@ -229,6 +254,70 @@ def _solve_rows(u_ref, A, b, lo, hi, e_row):
     u = jnp.where(use_gi, u_gi, u)
     lam = jnp.where(use_gi, lam_gi, lam)
     return u, lam, feasible, slack, sigma
+
+
+def _infeasible_rows(u_ref, A, b, lo, hi, e_row):
+    """The enumeration's answer where no projection candidate is feasible.
+
+    Enumerates the least-squares slack s*, then projects onto the slackened
+    rows. Arguments as `_solve_rows`.
+
+    Returns:
+        (u, lam, feasible, slack, certified): as `_solve_rows`, and whether
+        both enumerations certified their best candidate (where not, the
+        caller asks the active-set method).
+    """
+    dt = u_ref.dtype
+    tol = ENUM_EPS * jnp.finfo(dt).eps
+    z = _scale_rows(u_ref, A, b, lo, hi, e_row)
+    s_w, res_s = _qp_enum.least_slack(z.A_w, z.b_w / z.sigma, z.lon, z.hin)
+    s = s_w * z.inv_w
+    s_rel = s * z.inv_n
+    x, lam_n, res = _qp_enum.project(z.x0, z.An, z.bn + s_rel, z.lon, z.hin)
+    u = jnp.clip(x * z.sigma, lo, hi)
+    lam = lam_n * z.sigma * z.inv_n
+    feasible = jnp.max(s_rel) <= 64 * jnp.finfo(dt).eps
+    certified = (res_s <= tol) & (res <= tol)
+    return u, lam, feasible, s * z.sigma, certified
+
+
+def _solve_rows(u_ref, A, b, lo, hi, e_row):
+    """k >= 2 forward pass on rows scaled by powers of two.
+
+    A, b are the raw rows times 2^-e_row (max-abs in [1/2, 1) per row, zero
+    rows zero). Multiplying a row by a power of two changes no rounding, so
+    every quantity below equals the one computed from the raw rows, only
+    without their overflow and underflow.
+
+    Shapes that `_qp_enum` covers are enumerated: the projection's best
+    candidate is kept where its KKT residual is below ENUM_EPS eps (the
+    data's unit scale), and the rest -- infeasible instances, or a residual
+    that rounding keeps above the tolerance -- go to `_infeasible_rows`,
+    gathered so that a batch pays only for the instances that need it
+    (`_when_any`). Other shapes use `_active_set_rows`.
+
+    Returns:
+        (u, lam, feasible, slack, sigma): lam and slack in the scaled rows'
+        units, sigma the data scale the tolerances are relative to.
+    """
+    k, m = A.shape
+    if not _qp_enum.supported(k, m):
+        return _active_set_rows(u_ref, A, b, lo, hi, e_row)
+    dt = u_ref.dtype
+    z = _scale_rows(u_ref, A, b, lo, hi, e_row)
+    x, lam_n, res = _qp_enum.project(z.x0, z.An, z.bn, z.lon, z.hin)
+    done = res <= ENUM_EPS * jnp.finfo(dt).eps
+    u = jnp.clip(x * z.sigma, lo, hi)
+    lam = lam_n * z.sigma * z.inv_n
+    out = (u, lam, done, jnp.zeros(k, dt))
+    # Two flat tiers, not nested ones: a `when_any` inside another's loop
+    # body cost 9x its work even when it ran nothing.
+    slow = _when_any.when_any(_infeasible_rows, ~done, u_ref, A, b, lo, hi, e_row)
+    out = tuple(jnp.where(done, o, n) for o, n in zip(out, slow[:4]))
+    exact = done | slow[4]
+    last = _when_any.when_any(_active_set_rows, ~exact, u_ref, A, b, lo, hi, e_row)
+    out = tuple(jnp.where(exact, o, n) for o, n in zip(out, last[:4]))
+    return out + (z.sigma,)
 
 
 @jax.custom_jvp

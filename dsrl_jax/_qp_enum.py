@@ -1,0 +1,197 @@
+"""Closed-form k >= 2 projection by enumerating active sets (private helpers of `dsrl_jax.qp`).
+
+The projection of x0 onto box ∩ {A x + b >= 0} has a unique KKT point, and
+among its multiplier vectors there is a vertex of their polyhedron: one whose
+active constraints are linearly independent. So the solution is among the
+*candidates*: a box pattern (each coordinate free, at lo or at hi) and a set
+R of rows held tight with |R| <= #free, independent on the free
+coordinates. Each candidate is one small linear solve -- Gram-Schmidt of
+the rows of R on the free coordinates, written out in Python over the
+<= 4 rows and <= 4 coordinates, every operation elementwise on an array
+over the candidates -- and its KKT residual (row violation, negative
+multiplier, a free coordinate outside its bounds, a clamped one whose
+unconstrained value lies inside them) says whether it is the solution. The
+candidate with the smallest residual is returned with that residual; the
+caller accepts it only below a tolerance and otherwise falls back to the
+active-set method. No loop, no data-dependent branch: jit(vmap) costs the
+same for every instance.
+
+The least-violation slack of an infeasible problem is enumerated the same
+way on its dual, max over mu >= 0 of -|mu|^2/2 - mu.b - sum_i
+max(g_i lo_i, g_i hi_i) with g = A^T mu, whose maximiser is the unique
+slack s* = min_x |max(0, -(A x + b))|: a candidate is a box pattern
+(g_i = 0 where free), a set S of violated rows (mu_j = 0 off S) with
+A_SF of full column rank; x_F is the least-squares solution of the rows of
+S on the free coordinates and mu_S = -(A x + b)_S.
+
+Counts for (k, m) = (2, 2), (3, 3), (4, 4): 15, 106 and 576 projection
+candidates; `MAX_CANDIDATES` bounds the size of the enumerated programs.
+"""
+
+from __future__ import annotations
+
+import functools
+import itertools
+
+import jax.numpy as jnp
+import numpy as np
+
+MAX_ROWS = 4
+MAX_DIM = 4
+
+
+@functools.lru_cache(maxsize=None)
+def candidates(k: int, m: int, slack: bool):
+    """Static candidate table: (free (C, m), at_hi (C, m), rows (C, k)) bool arrays.
+
+    Projection (slack False): |rows| <= |free|. Slack (True): |free| <= |rows|.
+    Ordered by the number of active constraints, so that among exact ties
+    (degenerate data) the candidate with fewest wins.
+    """
+    out = []
+    for pattern in itertools.product((0, 1, 2), repeat=m):  # lo, hi, free
+        free = np.array([p == 2 for p in pattern], bool)
+        at_hi = np.array([p == 1 for p in pattern], bool)
+        for sel in itertools.product((False, True), repeat=k):
+            rows = np.array(sel, bool)
+            if (free.sum() <= rows.sum()) if slack else (rows.sum() <= free.sum()):
+                size = rows.sum() + (m - free.sum())
+                out.append((size, free, at_hi, rows))
+    out.sort(key=lambda c: c[0])
+    return tuple(np.array([c[i] for c in out]) for i in (1, 2, 3))
+
+
+def supported(k: int, m: int) -> bool:
+    """Whether (k, m) is enumerated (else the active-set method solves it).
+
+    Up to 4 rows and 4 coordinates: (4, 4) has 576 projection and 1,296
+    slack candidates, and the tables grow as 3^m 2^k; beyond that the
+    active-set method is cheaper than the enumeration.
+    """
+    return 2 <= k <= MAX_ROWS and m <= MAX_DIM
+
+
+def _dot(x, y):
+    return sum(a * b for a, b in zip(x, y))
+
+
+def project(x0, A, b, lo, hi):
+    """Projection of x0 onto {lo <= x <= hi, A x + b >= 0}, rows unit or zero.
+
+    Args:
+        x0, lo, hi: (m,) data of unit scale; A (k, m), b (k,).
+
+    Returns:
+        (x, lam, residual): the best candidate, its multipliers (x =
+        clip(x0 + A^T lam) at the solution) and its KKT residual in the
+        data's units (0 at the exact solution, up to rounding).
+    """
+    k, m = A.shape
+    dt = x0.dtype
+    tables = candidates(k, m, False)
+    F = [jnp.asarray(tables[0][:, i]) for i in range(m)]
+    H = [jnp.asarray(tables[1][:, i]) for i in range(m)]
+    R = [jnp.asarray(tables[2][:, j]) for j in range(k)]
+    a = [[A[j, i] for i in range(m)] for j in range(k)]
+    # The fixed part of each candidate's point: x0 on free coordinates, the
+    # bound elsewhere; then each row of R is made tight by a move in the span
+    # of those rows restricted to the free coordinates.
+    fixed = [jnp.where(F[i], x0[i], jnp.where(H[i], hi[i], lo[i])) for i in range(m)]
+    r = [_dot(a[j], fixed) + b[j] for j in range(k)]
+    # Gram-Schmidt: the rows of R on F are L Q, L lower triangular.
+    q, L = [], [[None] * k for _ in range(k)]
+    valid = jnp.ones(F[0].shape, bool)
+    for j in range(k):
+        v = [jnp.where(R[j] & F[i], a[j][i], 0.0) for i in range(m)]
+        for i in range(j):
+            L[j][i] = _dot(q[i], v)
+            v = [vt - L[j][i] * qt for vt, qt in zip(v, q[i])]
+        norm = jnp.sqrt(_dot(v, v))
+        # A row (nearly) in the span of the earlier ones: a dependent set,
+        # which some other candidate with independent rows replaces.
+        ok = norm > 1024 * jnp.finfo(dt).eps
+        valid = valid & (ok | ~R[j])
+        L[j][j] = jnp.where(R[j] & ok, norm, 1.0)
+        inv = jnp.where(R[j] & ok, 1.0 / L[j][j], 0.0)
+        q.append([vt * inv for vt in v])
+    y = []
+    for j in range(k):
+        acc = -r[j] - sum((L[j][i] * y[i] for i in range(j)), jnp.zeros((), dt))
+        y.append(jnp.where(R[j], acc / L[j][j], 0.0))
+    lam = [None] * k
+    for j in reversed(range(k)):
+        acc = y[j] - sum((L[t][j] * lam[t] for t in range(j + 1, k)), jnp.zeros((), dt))
+        lam[j] = jnp.where(R[j], acc / L[j][j], 0.0)
+    x = [fixed[i] + _dot([q[j][i] for j in range(k)], y) for i in range(m)]
+    w = [x0[i] + _dot([a[j][i] for j in range(k)], lam) for i in range(m)]
+    res = jnp.where(valid, jnp.zeros((), dt), jnp.inf)
+    for j in range(k):
+        res = jnp.maximum(res, -(_dot(a[j], x) + b[j]))
+        res = jnp.maximum(res, -lam[j])
+    for i in range(m):
+        res = jnp.maximum(res, jnp.where(F[i], jnp.maximum(lo[i] - x[i], x[i] - hi[i]),
+                                         jnp.where(H[i], hi[i] - w[i], w[i] - lo[i])))
+    # NaN residuals (an overflowing candidate) never win.
+    res = jnp.where(jnp.isnan(res), jnp.inf, res)
+    best = jnp.argmin(res)
+    return (jnp.stack(x, -1)[best], jnp.stack(lam, -1)[best], res[best])
+
+
+def least_slack(A, b, lo, hi):
+    """The least-squares slack s* = argmin_{lo <= x <= hi} |max(0, -(A x + b))|.
+
+    Args:
+        A (k, m), b (k,): the rows in the units the least squares weighs them.
+        lo, hi: (m,) bounds of unit scale.
+
+    Returns:
+        (s, residual): s* >= 0 of the best candidate and its KKT residual
+        (dimensionless; 0 at the exact answer, up to rounding).
+    """
+    k, m = A.shape
+    dt = A.dtype
+    tiny = jnp.finfo(dt).tiny
+    tables = candidates(k, m, True)
+    F = [jnp.asarray(tables[0][:, i]) for i in range(m)]
+    H = [jnp.asarray(tables[1][:, i]) for i in range(m)]
+    S = [jnp.asarray(tables[2][:, j]) for j in range(k)]
+    a = [[A[j, i] for i in range(m)] for j in range(k)]
+    norms = [jnp.sqrt(_dot(a[j], a[j])) for j in range(k)]
+    fixed = [jnp.where(F[i], jnp.zeros((), dt), jnp.where(H[i], hi[i], lo[i])) for i in range(m)]
+    c = [_dot(a[j], fixed) + b[j] for j in range(k)]
+    # Gram-Schmidt of the free columns of A_S: A_SF = Q U, U upper triangular.
+    q, U = [], [[None] * m for _ in range(m)]
+    valid = jnp.ones(F[0].shape, bool)
+    for i in range(m):
+        v = [jnp.where(S[j] & F[i], a[j][i], 0.0) for j in range(k)]
+        for t in range(i):
+            U[t][i] = _dot(q[t], v)
+            v = [vj - U[t][i] * qj for vj, qj in zip(v, q[t])]
+        norm = jnp.sqrt(_dot(v, v))
+        ok = norm > 1024 * jnp.finfo(dt).eps * jnp.maximum(
+            jnp.sqrt(sum(jnp.where(S[j], a[j][i] ** 2, 0.0) for j in range(k))), tiny)
+        valid = valid & (ok | ~F[i])
+        U[i][i] = jnp.where(F[i] & ok, norm, 1.0)
+        inv = jnp.where(F[i] & ok, 1.0 / U[i][i], 0.0)
+        q.append([vj * inv for vj in v])
+    cs = [jnp.where(S[j], c[j], 0.0) for j in range(k)]
+    z = [-_dot(q[i], cs) for i in range(m)]
+    xf = [None] * m
+    for i in reversed(range(m)):
+        acc = z[i] - sum((U[i][t] * xf[t] for t in range(i + 1, m)), jnp.zeros((), dt))
+        xf[i] = jnp.where(F[i], acc / U[i][i], 0.0)
+    x = [jnp.where(F[i], xf[i], fixed[i]) for i in range(m)]
+    r = [_dot(a[j], x) + b[j] for j in range(k)]
+    mu = [jnp.where(S[j], jnp.maximum(-r[j], 0.0), 0.0) for j in range(k)]
+    res = jnp.where(valid, jnp.zeros((), dt), jnp.inf)
+    for j in range(k):
+        dist = r[j] / jnp.maximum(norms[j], tiny)
+        res = jnp.maximum(res, jnp.where(S[j], dist, -dist))
+    for i in range(m):
+        g = sum(a[j][i] * mu[j] for j in range(k))
+        size = sum(jnp.abs(a[j][i]) * mu[j] for j in range(k)) + tiny
+        res = jnp.maximum(res, jnp.where(F[i], jnp.maximum(lo[i] - x[i], x[i] - hi[i]),
+                                         jnp.where(H[i], -g, g) / size))
+    res = jnp.where(jnp.isnan(res), jnp.inf, res)
+    best = jnp.argmin(res)
+    return jnp.stack(mu, -1)[best], res[best]

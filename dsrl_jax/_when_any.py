@@ -1,0 +1,84 @@
+"""Run a costly per-instance function only on the instances of a batch that need it (private).
+
+`when_any(fn, flag, *args)` means, for one instance, ``fn(*args) if flag else
+zeros``. Under `jax.vmap` a `lax.cond` with a batched predicate becomes a
+select that runs both branches for every instance; here the batching rule
+instead gathers the flagged instances into chunks of `CHUNK` and runs `fn`
+(vmapped) on those chunks alone, in a `lax.while_loop` whose trip count is
+ceil(#flagged / CHUNK). A batch with nothing flagged costs a sort and a
+scatter. Nested `vmap`s (seeds x batch) flatten into one batch first: the
+rule calls `when_any` again on the merged axis, so the outermost level is
+the one that runs the loop.
+
+Only for values with no tangent (the solver's forward pass on
+`stop_gradient`-ed data): `custom_vmap` has no reverse-mode rule of its own.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+from jax.custom_batching import custom_vmap
+
+CHUNK = 64
+
+
+def _compacted(fn, flag, args):
+    """fn over the rows of `args` where `flag` (n,), zeros elsewhere."""
+    n = flag.shape[0]
+    chunk = min(n, CHUNK)
+    n_flagged = jnp.sum(flag.astype(jnp.int32))
+    # Flagged instances first, in their order; the tail pads with index n,
+    # which every gather clamps and every scatter drops.
+    order = jnp.argsort(~flag, stable=True)
+    slots = -(-n // chunk) * chunk
+    order = jnp.concatenate([order, jnp.full((slots - n,), n, order.dtype)])
+    out_shape = jax.eval_shape(lambda *a: jax.vmap(fn)(*a), *(a[:chunk] for a in args))
+    outs = jax.tree.map(lambda s: jnp.zeros((n,) + s.shape[1:], s.dtype), out_shape)
+
+    def body(carry):
+        i, outs = carry
+        idx = jax.lax.dynamic_slice_in_dim(order, i * chunk, chunk)
+        valid = i * chunk + jnp.arange(chunk) < n_flagged
+        sub = [jnp.take(a, idx, axis=0, mode="clip") for a in args]
+        res = jax.vmap(fn)(*sub)
+        dest = jnp.where(valid, idx, n)
+        outs = jax.tree.map(lambda o, r: o.at[dest].set(r, mode="drop"), outs, res)
+        return i + 1, outs
+
+    _, outs = jax.lax.while_loop(lambda c: c[0] * chunk < n_flagged, body,
+                                 (jnp.zeros((), jnp.int32), outs))
+    return outs
+
+
+@functools.lru_cache(maxsize=None)
+def _batched(fn):
+    """The custom_vmap function of `fn` on a leading instance axis."""
+
+    @custom_vmap
+    def run(flag, *args):
+        return _compacted(fn, flag, args)
+
+    @run.def_vmap
+    def _rule(axis_size, in_batched, flag, *args):
+        vals = [x if b else jnp.broadcast_to(x, (axis_size,) + x.shape)
+                for x, b in zip((flag,) + args, in_batched)]
+        lead = vals[0].shape[:2]
+        flat = [x.reshape((lead[0] * lead[1],) + x.shape[2:]) for x in vals]
+        outs = run(*flat)
+        outs = jax.tree.map(lambda o: o.reshape(lead + o.shape[1:]), outs)
+        return outs, jax.tree.map(lambda _: True, outs)
+
+    return run
+
+
+def when_any(fn, flag: jax.Array, *args: jax.Array):
+    """``fn(*args)`` where `flag`, zeros of its output where not (one instance).
+
+    `fn` must be a hashable function of arrays (a module-level function), its
+    output a pytree of arrays; `flag` a () bool.
+    """
+    outs = _batched(fn)(flag[None], *(a[None] for a in args))
+    return jax.tree.map(lambda o: o[0], outs)
