@@ -33,8 +33,11 @@ from __future__ import annotations
 import functools
 import itertools
 
+import jax
 import jax.numpy as jnp
 import numpy as np
+
+from dsrl_jax import _qp_kkt, _qp_one
 
 MAX_ROWS = 4
 MAX_DIM = 4
@@ -44,7 +47,7 @@ MAX_DIM = 4
 def candidates(k: int, m: int, slack: bool):
     """Static candidate table: (free (C, m), at_hi (C, m), rows (C, k)) bool arrays.
 
-    Projection (slack False): |rows| <= |free|. Slack (True): |free| <= |rows|.
+    Projection (slack False): 2 <= |rows| <= |free|. Slack (True): 1 <= |free| <= |rows|.
     Ordered by the number of active constraints, so that among exact ties
     (degenerate data) the candidate with fewest wins.
     """
@@ -54,7 +57,12 @@ def candidates(k: int, m: int, slack: bool):
         at_hi = np.array([p == 1 for p in pattern], bool)
         for sel in itertools.product((False, True), repeat=k):
             rows = np.array(sel, bool)
-            if (free.sum() <= rows.sum()) if slack else (rows.sum() <= free.sum()):
+            # A projection candidate with fewer than two rows is one of the
+            # closed forms of `project` (the clip, or one row by `_qp_one`).
+            # A slack candidate without free coordinates is a vertex, whose
+            # violated rows are implied: `least_slack` takes the 2^m vertices
+            # in closed form.
+            if (1 <= free.sum() <= rows.sum()) if slack else (2 <= rows.sum() <= free.sum()):
                 size = rows.sum() + (m - free.sum())
                 out.append((size, free, at_hi, rows))
     out.sort(key=lambda c: c[0])
@@ -88,6 +96,8 @@ def project(x0, A, b, lo, hi):
     """
     k, m = A.shape
     dt = x0.dtype
+    c = _qp_kkt.row_scale(A)
+    singles = jax.vmap(_qp_one.solve_one, in_axes=(None, 0, 0, None, None, 0))(x0, A, b, lo, hi, c)
     tables = candidates(k, m, False)
     F = [jnp.asarray(tables[0][:, i]) for i in range(m)]
     H = [jnp.asarray(tables[1][:, i]) for i in range(m)]
@@ -133,8 +143,23 @@ def project(x0, A, b, lo, hi):
                                          jnp.where(H[i], hi[i] - w[i], w[i] - lo[i])))
     # NaN residuals (an overflowing candidate) never win.
     res = jnp.where(jnp.isnan(res), jnp.inf, res)
+    # The candidates with fewer than two rows, in closed form: no row (the
+    # clip of x0) and each row alone (`_qp_one`, exact for its own problem,
+    # so its residual is the other rows' violation).
+    few = jnp.concatenate([jnp.clip(x0, lo, hi)[None], singles[0]])
+    few_lam = jnp.concatenate([jnp.zeros((1, k), dt), jnp.diag(singles[1])])
+    few_res = jnp.max(-(few @ A.T + b), axis=1)
+    # A row tight only at a box vertex can round to "never reached", and
+    # `_qp_one` then returns the largest float as its multiplier: such a
+    # candidate is left to the active-set method.
+    reached = jnp.concatenate([jnp.ones((1,), bool),
+                               singles[1] < jnp.sqrt(jnp.finfo(dt).max)])
+    few_res = jnp.where(jnp.isnan(few_res) | ~reached, jnp.inf, jnp.maximum(few_res, 0.0))
+    X = jnp.concatenate([few, jnp.stack(x, -1)])
+    Lam = jnp.concatenate([few_lam, jnp.stack(lam, -1)])
+    res = jnp.concatenate([few_res, res])
     best = jnp.argmin(res)
-    return (jnp.stack(x, -1)[best], jnp.stack(lam, -1)[best], res[best])
+    return X[best], Lam[best], res[best]
 
 
 def least_slack(A, b, lo, hi):
@@ -192,6 +217,15 @@ def least_slack(A, b, lo, hi):
         size = sum(jnp.abs(a[j][i]) * mu[j] for j in range(k)) + tiny
         res = jnp.maximum(res, jnp.where(F[i], jnp.maximum(lo[i] - x[i], x[i] - hi[i]),
                                          jnp.where(H[i], -g, g) / size))
+    # The vertices: mu = the violations there; only the box signs to check.
+    at_hi = np.array(list(itertools.product((False, True), repeat=m)), bool)
+    V = jnp.where(jnp.asarray(at_hi), hi, lo)
+    mu_v = jnp.maximum(-(V @ A.T + b), 0.0)
+    g = mu_v @ A
+    size = mu_v @ jnp.abs(A) + tiny
+    res_v = jnp.max(jnp.where(jnp.asarray(at_hi), -g, g) / size, axis=1)
+    mu = jnp.concatenate([mu_v, jnp.stack(mu, -1)])
+    res = jnp.concatenate([jnp.maximum(res_v, 0.0), res])
     res = jnp.where(jnp.isnan(res), jnp.inf, res)
     best = jnp.argmin(res)
-    return jnp.stack(mu, -1)[best], res[best]
+    return mu[best], res[best]
