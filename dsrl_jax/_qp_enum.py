@@ -43,11 +43,11 @@ MAX_ROWS = 4
 MAX_DIM = 4
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def candidates(k: int, m: int, slack: bool):
     """Static candidate table: (free (C, m), at_hi (C, m), rows (C, k)) bool arrays.
 
-    Projection (slack False): 2 <= |rows| <= |free|. Slack (True): 1 <= |free| <= |rows|.
+    Projection (slack False): 2 <= |rows| <= |free|. Slack (True): 1 <= |free| < |rows|.
     Ordered by the number of active constraints, so that among exact ties
     (degenerate data) the candidate with fewest wins.
     """
@@ -61,8 +61,10 @@ def candidates(k: int, m: int, slack: bool):
             # closed forms of `project` (the clip, or one row by `_qp_one`).
             # A slack candidate without free coordinates is a vertex, whose
             # violated rows are implied: `least_slack` takes the 2^m vertices
-            # in closed form.
-            if (1 <= free.sum() <= rows.sum()) if slack else (2 <= rows.sum() <= free.sum()):
+            # in closed form. One with as many free coordinates as violated
+            # rows solves those rows exactly (mu = 0): it can be the answer
+            # only of a feasible problem, which `least_slack` is not asked.
+            if (1 <= free.sum() < rows.sum()) if slack else (2 <= rows.sum() <= free.sum()):
                 size = rows.sum() + (m - free.sum())
                 out.append((size, free, at_hi, rows))
     out.sort(key=lambda c: c[0])
@@ -80,7 +82,7 @@ def supported(k: int, m: int) -> bool:
 
 
 def _dot(x, y):
-    return sum(a * b for a, b in zip(x, y))
+    return sum(a * b for a, b in zip(x, y, strict=True))
 
 
 def project(x0, A, b, lo, hi):
@@ -115,7 +117,7 @@ def project(x0, A, b, lo, hi):
         v = [jnp.where(R[j] & F[i], a[j][i], 0.0) for i in range(m)]
         for i in range(j):
             L[j][i] = _dot(q[i], v)
-            v = [vt - L[j][i] * qt for vt, qt in zip(v, q[i])]
+            v = [vt - L[j][i] * qt for vt, qt in zip(v, q[i], strict=True)]
         norm = jnp.sqrt(_dot(v, v))
         # A row (nearly) in the span of the earlier ones: a dependent set,
         # which some other candidate with independent rows replaces.
@@ -165,6 +167,9 @@ def project(x0, A, b, lo, hi):
 def least_slack(A, b, lo, hi):
     """The least-squares slack s* = argmin_{lo <= x <= hi} |max(0, -(A x + b))|.
 
+    For infeasible problems (s* != 0): the candidates that can only give
+    s* = 0 are left out, so a feasible problem may come back uncertified.
+
     Args:
         A (k, m), b (k,): the rows in the units the least squares weighs them.
         lo, hi: (m,) bounds of unit scale.
@@ -191,7 +196,7 @@ def least_slack(A, b, lo, hi):
         v = [jnp.where(S[j] & F[i], a[j][i], 0.0) for j in range(k)]
         for t in range(i):
             U[t][i] = _dot(q[t], v)
-            v = [vj - U[t][i] * qj for vj, qj in zip(v, q[t])]
+            v = [vj - U[t][i] * qj for vj, qj in zip(v, q[t], strict=True)]
         norm = jnp.sqrt(_dot(v, v))
         ok = norm > 1024 * jnp.finfo(dt).eps * jnp.maximum(
             jnp.sqrt(sum(jnp.where(S[j], a[j][i] ** 2, 0.0) for j in range(k))), tiny)

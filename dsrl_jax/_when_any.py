@@ -3,10 +3,10 @@
 `when_any(fn, flag, *args)` means, for one instance, ``fn(*args) if flag else
 zeros``. Under `jax.vmap` a `lax.cond` with a batched predicate becomes a
 select that runs both branches for every instance; here the batching rule
-instead gathers the flagged instances into chunks of `CHUNK` and runs `fn`
-(vmapped) on those chunks alone, in a `lax.while_loop` whose trip count is
-ceil(#flagged / CHUNK). A batch with nothing flagged costs a sort and a
-scatter. Nested `vmap`s (seeds x batch) flatten into one batch first: the
+instead gathers the flagged instances into chunks and runs `fn` (vmapped)
+on those chunks alone: whole chunks of n / BULK first, then the rest in
+chunks of `CHUNK`, so the work is at most #flagged + CHUNK - 1 instances.
+A batch with nothing flagged costs a sort and a scatter. Nested `vmap`s (seeds x batch) flatten into one batch first: the
 rule calls `when_any` again on the merged axis, so the outermost level is
 the one that runs the loop.
 
@@ -23,37 +23,52 @@ import jax.numpy as jnp
 from jax.custom_batching import custom_vmap
 
 CHUNK = 64
+BULK = 8
 
 
 def _compacted(fn, flag, args):
     """fn over the rows of `args` where `flag` (n,), zeros elsewhere."""
     n = flag.shape[0]
-    chunk = min(n, CHUNK)
     n_flagged = jnp.sum(flag.astype(jnp.int32))
     # Flagged instances first, in their order; the tail pads with index n,
     # which every gather clamps and every scatter drops.
     order = jnp.argsort(~flag, stable=True)
-    slots = -(-n // chunk) * chunk
-    order = jnp.concatenate([order, jnp.full((slots - n,), n, order.dtype)])
-    out_shape = jax.eval_shape(lambda *a: jax.vmap(fn)(*a), *(a[:chunk] for a in args))
+    order = jnp.concatenate([order, jnp.full((n,), n, order.dtype)])
+    small = min(n, CHUNK)
+    out_shape = jax.eval_shape(lambda *a: jax.vmap(fn)(*a), *(a[:small] for a in args))
     outs = jax.tree.map(lambda s: jnp.zeros((n,) + s.shape[1:], s.dtype), out_shape)
 
-    def body(carry):
-        i, outs = carry
-        idx = jax.lax.dynamic_slice_in_dim(order, i * chunk, chunk)
-        valid = i * chunk + jnp.arange(chunk) < n_flagged
-        sub = [jnp.take(a, idx, axis=0, mode="clip") for a in args]
-        res = jax.vmap(fn)(*sub)
-        dest = jnp.where(valid, idx, n)
-        outs = jax.tree.map(lambda o, r: o.at[dest].set(r, mode="drop"), outs, res)
-        return i + 1, outs
+    def loop(chunk, start, stop, outs):
+        # Chunks of `chunk` from slot `start` while a whole one fits before
+        # `stop` (or, with stop = None, while any flagged slot is left).
+        def body(carry):
+            at, outs = carry
+            idx = jax.lax.dynamic_slice_in_dim(order, at, chunk)
+            valid = at + jnp.arange(chunk) < n_flagged
+            sub = [jnp.take(a, idx, axis=0, mode="clip") for a in args]
+            res = jax.vmap(fn)(*sub)
+            dest = jnp.where(valid, idx, n)
+            outs = jax.tree.map(lambda o, r: o.at[dest].set(r, mode="drop"), outs, res)
+            return at + chunk, outs
 
-    _, outs = jax.lax.while_loop(lambda c: c[0] * chunk < n_flagged, body,
-                                 (jnp.zeros((), jnp.int32), outs))
+        def more(carry):
+            at = carry[0]
+            return at < n_flagged if stop is None else at + chunk <= stop
+
+        return jax.lax.while_loop(more, body, (start, outs))
+
+    # Each pass of a loop costs a fixed overhead besides its work (its
+    # kernels are launched once per pass), so the bulk goes in chunks of
+    # n / BULK and only the remainder in chunks of CHUNK.
+    at = jnp.zeros((), order.dtype)
+    big = n // BULK
+    if big > small:
+        at, outs = loop(big, at, n_flagged, outs)
+    _, outs = loop(small, at, None, outs)
     return outs
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _batched(fn):
     """The custom_vmap function of `fn` on a leading instance axis."""
 
@@ -64,7 +79,7 @@ def _batched(fn):
     @run.def_vmap
     def _rule(axis_size, in_batched, flag, *args):
         vals = [x if b else jnp.broadcast_to(x, (axis_size,) + x.shape)
-                for x, b in zip((flag,) + args, in_batched)]
+                for x, b in zip((flag,) + args, in_batched, strict=True)]
         lead = vals[0].shape[:2]
         flat = [x.reshape((lead[0] * lead[1],) + x.shape[2:]) for x in vals]
         outs = run(*flat)

@@ -313,10 +313,10 @@ def _solve_rows(u_ref, A, b, lo, hi, e_row):
     # Two flat tiers, not nested ones: a `when_any` inside another's loop
     # body cost 9x its work even when it ran nothing.
     slow = _when_any.when_any(_infeasible_rows, ~done, u_ref, A, b, lo, hi, e_row)
-    out = tuple(jnp.where(done, o, n) for o, n in zip(out, slow[:4]))
+    out = tuple(jnp.where(done, o, n) for o, n in zip(out, slow[:4], strict=True))
     exact = done | slow[4]
     last = _when_any.when_any(_active_set_rows, ~exact, u_ref, A, b, lo, hi, e_row)
-    out = tuple(jnp.where(exact, o, n) for o, n in zip(out, last[:4]))
+    out = tuple(jnp.where(exact, o, n) for o, n in zip(out, last[:4], strict=True))
     return out + (z.sigma,)
 
 

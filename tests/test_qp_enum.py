@@ -1,0 +1,166 @@
+"""Tests of the k >= 2 enumeration (`dsrl_jax._qp_enum`) and of `_when_any`,
+the batching rule that runs the slower tiers only on the instances that need
+them. `tests/test_qp.py` checks the public `qp.solve` built on them."""
+
+import clarabel
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from dsrl_jax import _qp_dual, _qp_enum, _when_any, qp
+from tests.test_qp import batched_solve, kkt_residuals, make_instances
+
+# ---------------------------------------------------------------- _when_any
+
+_seen = []
+
+
+def _doubled(x):
+    # Records how many instances each call of the costly branch received.
+    jax.debug.callback(lambda v: _seen.append(v.shape[0] if v.ndim else 1), x[..., 0])
+    return 2.0 * x, jnp.sum(x)
+
+
+def _apply(flag, x):
+    return _when_any.when_any(_doubled, flag, x)
+
+
+@pytest.mark.parametrize("n,n_flagged", [(1, 1), (130, 0), (130, 70), (1000, 1000),
+                                         (1000, 333)])
+def test_when_any_runs_the_branch_on_the_flagged_instances_only(n, n_flagged):
+    """fn's value where flagged and zeros elsewhere, and fn is handed at most
+    n_flagged + CHUNK - 1 instances in all (chunks of n / BULK, then CHUNK):
+    the work follows the flagged count, not the batch."""
+    rng = np.random.default_rng(n + n_flagged)
+    x = rng.normal(size=(n, 3)).astype(np.float32)
+    flag = np.zeros(n, bool)
+    flag[rng.choice(n, n_flagged, replace=False)] = True
+    _seen.clear()
+    y, s = jax.block_until_ready(jax.jit(jax.vmap(_apply))(flag, x))
+    np.testing.assert_array_equal(np.asarray(y), np.where(flag[:, None], 2 * x, 0.0))
+    np.testing.assert_allclose(np.asarray(s), np.where(flag, x.sum(1), 0.0), rtol=1e-6)
+    assert n_flagged <= sum(_seen) <= n_flagged + _when_any.CHUNK - 1
+
+
+def test_when_any_merges_nested_vmaps_into_one_batch():
+    """vmap(vmap(.)) (seeds x batch) gives the per-instance semantics, and
+    the branch still sees only the flagged instances of the merged batch."""
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(4, 50, 3)).astype(np.float32)
+    flag = rng.random((4, 50)) < 0.1
+    _seen.clear()
+    y, _ = jax.block_until_ready(jax.jit(jax.vmap(jax.vmap(_apply)))(flag, x))
+    np.testing.assert_array_equal(np.asarray(y), np.where(flag[..., None], 2 * x, 0.0))
+    assert flag.sum() <= sum(_seen) <= flag.sum() + _when_any.CHUNK - 1
+    # Unbatched, with a batch of one, and with an unbatched argument.
+    y1, _ = _apply(jnp.asarray(True), x[0, 0])
+    np.testing.assert_array_equal(np.asarray(y1), 2 * x[0, 0])
+    y2, _ = jax.vmap(_apply, in_axes=(0, None))(flag[0], x[0, 0])
+    np.testing.assert_array_equal(np.asarray(y2), np.where(flag[0][:, None], 2 * x[0, 0], 0.0))
+
+
+def test_when_any_inside_a_differentiated_function():
+    """On stop_gradient-ed data (as the solver uses it) grad and jacfwd pass
+    through, and the value it feeds forward is the one of the branch."""
+    def f(x):
+        y, _ = _when_any.when_any(_doubled, jnp.asarray(True), jax.lax.stop_gradient(x))
+        return jnp.sum(y * x)
+
+    x = jnp.arange(3.0)
+    np.testing.assert_allclose(jax.grad(f)(x), 2 * x)
+    np.testing.assert_allclose(jax.vmap(jax.grad(f))(jnp.stack([x, x + 1])),
+                               2 * np.stack([x, x + 1]))
+    np.testing.assert_allclose(jax.jacfwd(f)(x), 2 * x)
+
+
+# ---------------------------------------------------------------- enumeration
+
+def _clarabel(u, A, b, lo, hi):
+    m, k = len(u), len(b)
+    G = sp.csc_matrix(np.vstack([-A, np.eye(m), -np.eye(m)]))
+    s = clarabel.DefaultSettings()
+    s.verbose = False
+    s.tol_gap_abs = s.tol_gap_rel = s.tol_feas = 1e-13
+    sol = clarabel.DefaultSolver(sp.csc_matrix(np.eye(m)), -u, G,
+                                 np.concatenate([b, hi, -lo]),
+                                 [clarabel.NonnegativeConeT(k + 2 * m)], s).solve()
+    return np.array(sol.x) if "Solved" in str(sol.status) else None
+
+
+@pytest.mark.parametrize("k,m", [(2, 2), (2, 4), (3, 3), (4, 2), (4, 4)])
+def test_enumeration_alone_finds_the_projection_float64(k, m):
+    """`project` on its own (no fallback) against Clarabel, on unit rows of
+    generic data: every feasible instance has an optimal candidate with
+    independent active constraints, so the best candidate's residual is
+    rounding (<= 64 eps, ENUM_EPS) and its point is the solution up to the
+    oracle's 1e-13 tolerances times the rows' conditioning (<= 1e-8 here)."""
+    rng = np.random.default_rng(10 * k + m)
+    n = 300
+    u, A, b, lo, hi = make_instances(rng, n, k, m, degenerate=False)
+    A = A / np.linalg.norm(A, axis=2, keepdims=True)
+    b = b + 1.0  # mostly feasible
+    with jax.enable_x64(True):
+        x, lam, res = (np.asarray(v) for v in jax.jit(jax.vmap(_qp_enum.project))(u, A, b, lo, hi))
+    found = 0
+    for i in range(n):
+        ref = _clarabel(u[i], A[i], b[i], lo[i], hi[i])
+        if ref is None:
+            continue
+        found += 1
+        assert res[i] <= qp.ENUM_EPS * np.finfo(np.float64).eps, i
+        assert np.abs(x[i] - ref).max() <= 1e-8, i
+        # The multipliers are the KKT multipliers of that point.
+        r = kkt_residuals(*(v[i:i + 1] for v in (u, A, b, lo, hi, x, lam)), np.zeros((1, k)))
+        assert max(r.values()) <= 1e-12, (i, r)
+    assert found >= n // 2
+
+
+@pytest.mark.parametrize("k,m", [(2, 2), (3, 3), (4, 2), (4, 4)])
+def test_least_slack_matches_wolfe_float64(k, m):
+    """The enumerated least-squares slack equals Wolfe's nearest point (an
+    independent finite method) on infeasible instances: s* is unique, so the
+    two agree to rounding (1e-10 relative to the data's unit scale)."""
+    rng = np.random.default_rng(20 * k + m)
+    n = 2000
+    _, A, b, lo, hi = make_instances(rng, n, k, m, degenerate=False)
+    b = b - 2.0  # mostly infeasible
+    with jax.enable_x64(True):
+        s, res = jax.jit(jax.vmap(_qp_enum.least_slack))(A, b, lo, hi)
+        w = jax.jit(jax.vmap(lambda *a: _qp_dual.min_norm_slack(*a, jnp.asarray(True), 200)))(
+            A, b, lo, hi)
+        s, res, w = np.asarray(s), np.asarray(res), np.asarray(w)
+    infeasible = w.max(axis=1) > 1e-6
+    assert infeasible.sum() >= n // 4
+    assert np.all(res[infeasible] <= qp.ENUM_EPS * np.finfo(np.float64).eps)
+    np.testing.assert_allclose(s[infeasible], w[infeasible], atol=1e-10 * (1 + np.abs(b).max()))
+
+
+@pytest.mark.parametrize("k,m", [(4, 4), (4, 2), (2, 4)])
+def test_four_rows_exact_against_clarabel_float64(k, m):
+    """qp.solve with k = 4 or m = 4, the enumeration's largest tables, on
+    the mixed data of tests/test_qp.py (degenerate and infeasible included)."""
+    rng = np.random.default_rng(30 * k + m)
+    n = 400
+    data = make_instances(rng, n, k, m)
+    with jax.enable_x64(True):
+        u, info = batched_solve(*data)
+        u, feas = np.asarray(u), np.asarray(info.feasible)
+    lam, slack = np.asarray(info.multipliers), np.asarray(info.slack)
+    res = kkt_residuals(*(x[feas] for x in (*data, u, lam, slack)))
+    assert max(res.values()) <= 1e-9, res
+    errs = []
+    for i in range(n):
+        ref = _clarabel(*(x[i] for x in data))
+        if ref is not None and feas[i]:
+            errs.append(np.abs(ref - u[i]).max())
+    assert len(errs) >= n // 3 and max(errs) <= 1e-7
+
+
+def test_enumerated_shapes():
+    """Up to 4 rows and 4 coordinates are enumerated; larger shapes and one
+    row are not (one row has its own closed form)."""
+    assert _qp_enum.supported(2, 2) and _qp_enum.supported(4, 4)
+    assert not _qp_enum.supported(1, 3)
+    assert not _qp_enum.supported(5, 2) and not _qp_enum.supported(2, 5)
