@@ -6,9 +6,10 @@ select that runs both branches for every instance; here the batching rule
 instead gathers the flagged instances into chunks and runs `fn` (vmapped)
 on those chunks alone: whole chunks of n / BULK first, then the rest in
 chunks of `CHUNK`, so the work is at most #flagged + CHUNK - 1 instances.
-A batch with nothing flagged costs a sort and a scatter. Nested `vmap`s (seeds x batch) flatten into one batch first: the
-rule calls `when_any` again on the merged axis, so the outermost level is
-the one that runs the loop.
+A batch with nothing flagged costs a sort and a scatter. Nested `vmap`s
+(seeds x batch) flatten into one batch first: the rule calls `when_any`
+again on the merged axis, so the outermost level is the one that runs the
+loop.
 
 Only for values with no tangent (the solver's forward pass on
 `stop_gradient`-ed data): `custom_vmap` has no reverse-mode rule of its own.
