@@ -96,10 +96,39 @@ def project(x0, A, b, lo, hi):
         clip(x0 + A^T lam) at the solution) and its KKT residual in the
         data's units (0 at the exact solution, up to rounding).
     """
-    k, m = A.shape
+    few, table = project_few(x0, A, b, lo, hi), project_table(x0, A, b, lo, hi)
+    first = few[2] <= table[2]
+    return tuple(jnp.where(first, f, t) for f, t in zip(few, table, strict=True))
+
+
+def project_few(x0, A, b, lo, hi):
+    """`project` over the candidates with fewer than two rows, in closed form.
+
+    No row (the clip of x0) and each row alone (`_qp_one`, exact for its own
+    problem, so its residual is the other rows' violation): k + 1 closed
+    forms, which answer every instance with at most one active row.
+    """
+    k, _ = A.shape
     dt = x0.dtype
     c = _qp_kkt.row_scale(A)
     singles = jax.vmap(_qp_one.solve_one, in_axes=(None, 0, 0, None, None, 0))(x0, A, b, lo, hi, c)
+    few = jnp.concatenate([jnp.clip(x0, lo, hi)[None], singles[0]])
+    few_lam = jnp.concatenate([jnp.zeros((1, k), dt), jnp.diag(singles[1])])
+    res = jnp.maximum(jnp.max(-(few @ A.T + b), axis=1), 0.0)
+    # A row tight only at a box vertex can round to "never reached", and
+    # `_qp_one` then returns the largest float as its multiplier: such a
+    # candidate is left to the active-set method.
+    reached = jnp.concatenate([jnp.ones((1,), bool),
+                               singles[1] < jnp.sqrt(jnp.finfo(dt).max)])
+    res = jnp.where(jnp.isnan(res) | ~reached, jnp.inf, res)
+    best = jnp.argmin(res)
+    return few[best], few_lam[best], res[best]
+
+
+def project_table(x0, A, b, lo, hi):
+    """`project` over the candidates with two or more rows (`candidates`)."""
+    k, m = A.shape
+    dt = x0.dtype
     tables = candidates(k, m, False)
     F = [jnp.asarray(tables[0][:, i]) for i in range(m)]
     H = [jnp.asarray(tables[1][:, i]) for i in range(m)]
@@ -145,23 +174,8 @@ def project(x0, A, b, lo, hi):
                                          jnp.where(H[i], hi[i] - w[i], w[i] - lo[i])))
     # NaN residuals (an overflowing candidate) never win.
     res = jnp.where(jnp.isnan(res), jnp.inf, res)
-    # The candidates with fewer than two rows, in closed form: no row (the
-    # clip of x0) and each row alone (`_qp_one`, exact for its own problem,
-    # so its residual is the other rows' violation).
-    few = jnp.concatenate([jnp.clip(x0, lo, hi)[None], singles[0]])
-    few_lam = jnp.concatenate([jnp.zeros((1, k), dt), jnp.diag(singles[1])])
-    few_res = jnp.max(-(few @ A.T + b), axis=1)
-    # A row tight only at a box vertex can round to "never reached", and
-    # `_qp_one` then returns the largest float as its multiplier: such a
-    # candidate is left to the active-set method.
-    reached = jnp.concatenate([jnp.ones((1,), bool),
-                               singles[1] < jnp.sqrt(jnp.finfo(dt).max)])
-    few_res = jnp.where(jnp.isnan(few_res) | ~reached, jnp.inf, jnp.maximum(few_res, 0.0))
-    X = jnp.concatenate([few, jnp.stack(x, -1)])
-    Lam = jnp.concatenate([few_lam, jnp.stack(lam, -1)])
-    res = jnp.concatenate([few_res, res])
     best = jnp.argmin(res)
-    return X[best], Lam[best], res[best]
+    return jnp.stack(x, -1)[best], jnp.stack(lam, -1)[best], res[best]
 
 
 def least_slack(A, b, lo, hi):

@@ -4,12 +4,16 @@
 zeros``. Under `jax.vmap` a `lax.cond` with a batched predicate becomes a
 select that runs both branches for every instance; here the batching rule
 instead gathers the flagged instances into chunks and runs `fn` (vmapped)
-on those chunks alone: whole chunks of n / BULK first, then the rest in
-chunks of `CHUNK`, so the work is at most #flagged + CHUNK - 1 instances.
-A batch with nothing flagged costs a sort and a scatter. Nested `vmap`s
-(seeds x batch) flatten into one batch first: the rule calls `when_any`
-again on the merged axis, so the outermost level is the one that runs the
-loop.
+on those chunks alone, one chunk per pass of a `lax.while_loop`, so the work
+is at most #flagged + chunk - 1 instances. A batch with nothing flagged
+costs a sort and a scatter. Nested `vmap`s (seeds x batch) flatten into one
+batch first: the rule calls `when_any` again on the merged axis, so the
+outermost level is the one that runs the loop.
+
+The chunk is `CHUNK` instances, or with ``bulk=True`` 1/`BULK` of the batch
+(at least `CHUNK`): each pass costs a fixed overhead besides its work, so a
+branch that many instances take runs in fewer, larger passes, and a rare
+and costly one in small ones. One loop per call keeps `fn` compiled once.
 
 Only for values with no tangent (the solver's forward pass on
 `stop_gradient`-ed data): `custom_vmap` has no reverse-mode rule of its own.
@@ -27,55 +31,45 @@ CHUNK = 64
 BULK = 8
 
 
-def _compacted(fn, flag, args):
+def _compacted(fn, bulk, flag, args):
     """fn over the rows of `args` where `flag` (n,), zeros elsewhere."""
     n = flag.shape[0]
+    chunk = min(n, max(CHUNK, n // BULK) if bulk else CHUNK)
     n_flagged = jnp.sum(flag.astype(jnp.int32))
     # Flagged instances first, in their order; the tail pads with index n,
     # which every gather clamps and every scatter drops.
     order = jnp.argsort(~flag, stable=True)
-    order = jnp.concatenate([order, jnp.full((n,), n, order.dtype)])
-    small = min(n, CHUNK)
-    out_shape = jax.eval_shape(lambda *a: jax.vmap(fn)(*a), *(a[:small] for a in args))
+    order = jnp.concatenate([order, jnp.full((chunk,), n, order.dtype)])
+    out_shape = jax.eval_shape(lambda *a: jax.vmap(fn)(*a), *(a[:chunk] for a in args))
     outs = jax.tree.map(lambda s: jnp.zeros((n,) + s.shape[1:], s.dtype), out_shape)
 
-    def loop(chunk, start, stop, outs):
-        # Chunks of `chunk` from slot `start` while a whole one fits before
-        # `stop` (or, with stop = None, while any flagged slot is left).
-        def body(carry):
-            at, outs = carry
-            idx = jax.lax.dynamic_slice_in_dim(order, at, chunk)
-            valid = at + jnp.arange(chunk) < n_flagged
-            sub = [jnp.take(a, idx, axis=0, mode="clip") for a in args]
-            res = jax.vmap(fn)(*sub)
-            dest = jnp.where(valid, idx, n)
-            outs = jax.tree.map(lambda o, r: o.at[dest].set(r, mode="drop"), outs, res)
-            return at + chunk, outs
+    def body(carry):
+        at, outs = carry
+        idx = jax.lax.dynamic_slice_in_dim(order, at, chunk)
+        valid = at + jnp.arange(chunk) < n_flagged
+        sub = [jnp.take(a, idx, axis=0, mode="clip") for a in args]
+        res = jax.vmap(fn)(*sub)
+        dest = jnp.where(valid, idx, n)
+        outs = jax.tree.map(lambda o, r: o.at[dest].set(r, mode="drop"), outs, res)
+        return at + chunk, outs
 
-        def more(carry):
-            at = carry[0]
-            return at < n_flagged if stop is None else at + chunk <= stop
+    def run(outs):
+        start = jnp.zeros((), order.dtype)
+        return jax.lax.while_loop(lambda c: c[0] < n_flagged, body, (start, outs))[1]
 
-        return jax.lax.while_loop(more, body, (start, outs))
-
-    # Each pass of a loop costs a fixed overhead besides its work (its
-    # kernels are launched once per pass), so the bulk goes in chunks of
-    # n / BULK and only the remainder in chunks of CHUNK.
-    at = jnp.zeros((), order.dtype)
-    big = n // BULK
-    if big > small:
-        at, outs = loop(big, at, n_flagged, outs)
-    _, outs = loop(small, at, None, outs)
-    return outs
+    # Behind a cond: XLA hoists the loop-invariant part of a loop body (fn's
+    # constants, their broadcasts) out of the loop, where it would run even
+    # when nothing is flagged.
+    return jax.lax.cond(n_flagged > 0, run, lambda o: o, outs)
 
 
 @functools.cache
-def _batched(fn):
+def _batched(fn, bulk):
     """The custom_vmap function of `fn` on a leading instance axis."""
 
     @custom_vmap
     def run(flag, *args):
-        return _compacted(fn, flag, args)
+        return _compacted(fn, bulk, flag, args)
 
     @run.def_vmap
     def _rule(axis_size, in_batched, flag, *args):
@@ -90,11 +84,12 @@ def _batched(fn):
     return run
 
 
-def when_any(fn, flag: jax.Array, *args: jax.Array):
+def when_any(fn, flag: jax.Array, *args: jax.Array, bulk: bool = False):
     """``fn(*args)`` where `flag`, zeros of its output where not (one instance).
 
     `fn` must be a hashable function of arrays (a module-level function), its
-    output a pytree of arrays; `flag` a () bool.
+    output a pytree of arrays; `flag` a () bool; `bulk` (static) picks the
+    chunk (module docstring).
     """
-    outs = _batched(fn)(flag[None], *(a[None] for a in args))
+    outs = _batched(fn, bulk)(flag[None], *(a[None] for a in args))
     return jax.tree.map(lambda o: o[0], outs)

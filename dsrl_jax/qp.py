@@ -281,6 +281,19 @@ def _infeasible_rows(u_ref, A, b, lo, hi, e_row):
     return u, lam, feasible, s * z.sigma, certified
 
 
+def _table_rows(u_ref, A, b, lo, hi, e_row):
+    """The enumeration over candidates with two or more tight rows.
+
+    Returns:
+        (u, lam, certified): as `_solve_rows`, and whether the best
+        candidate's KKT residual is within ENUM_EPS eps.
+    """
+    z = _scale_rows(u_ref, A, b, lo, hi, e_row)
+    x, lam_n, res = _qp_enum.project_table(z.x0, z.An, z.bn, z.lon, z.hin)
+    return (jnp.clip(x * z.sigma, lo, hi), lam_n * z.sigma * z.inv_n,
+            res <= ENUM_EPS * jnp.finfo(u_ref.dtype).eps)
+
+
 def _solve_rows(u_ref, A, b, lo, hi, e_row):
     """k >= 2 forward pass on rows scaled by powers of two.
 
@@ -289,12 +302,20 @@ def _solve_rows(u_ref, A, b, lo, hi, e_row):
     every quantity below equals the one computed from the raw rows, only
     without their overflow and underflow.
 
-    Shapes that `_qp_enum` covers are enumerated: the projection's best
-    candidate is kept where its KKT residual is below ENUM_EPS eps (the
-    data's unit scale), and the rest -- infeasible instances, or a residual
-    that rounding keeps above the tolerance -- go to `_infeasible_rows`,
-    gathered so that a batch pays only for the instances that need it
-    (`_when_any`). Other shapes use `_active_set_rows`.
+    Shapes that `_qp_enum` covers are solved in tiers, each accepting an
+    instance only where its best candidate's KKT residual is within
+    ENUM_EPS eps of the unit-scale data, and each later tier run only on the
+    instances the earlier ones left (`_when_any`), so a batch pays for the
+    tiers its instances need:
+
+    1. at most one active row: the clip and each row alone, in closed form;
+    2. two or more active rows: the enumeration's table (`_table_rows`);
+    3. no feasible candidate: the least-squares slack and the projection
+       onto the slackened rows, enumerated (`_infeasible_rows`);
+    4. a residual that rounding keeps above the tolerance: the active-set
+       method (`_active_set_rows`).
+
+    Other shapes go to the active-set method directly.
 
     Returns:
         (u, lam, feasible, slack, sigma): lam and slack in the scaled rows'
@@ -305,18 +326,24 @@ def _solve_rows(u_ref, A, b, lo, hi, e_row):
         return _active_set_rows(u_ref, A, b, lo, hi, e_row)
     dt = u_ref.dtype
     z = _scale_rows(u_ref, A, b, lo, hi, e_row)
-    x, lam_n, res = _qp_enum.project(z.x0, z.An, z.bn, z.lon, z.hin)
+    x, lam_n, res = _qp_enum.project_few(z.x0, z.An, z.bn, z.lon, z.hin)
     done = res <= ENUM_EPS * jnp.finfo(dt).eps
-    u = jnp.clip(x * z.sigma, lo, hi)
-    lam = lam_n * z.sigma * z.inv_n
-    out = (u, lam, done, jnp.zeros(k, dt))
-    # Two flat tiers, not nested ones: a `when_any` inside another's loop
-    # body cost 9x its work even when it ran nothing.
-    slow = _when_any.when_any(_infeasible_rows, ~done, u_ref, A, b, lo, hi, e_row)
-    out = tuple(jnp.where(done, o, n) for o, n in zip(out, slow[:4], strict=True))
-    exact = done | slow[4]
-    last = _when_any.when_any(_active_set_rows, ~exact, u_ref, A, b, lo, hi, e_row)
-    out = tuple(jnp.where(exact, o, n) for o, n in zip(out, last[:4], strict=True))
+    out = (jnp.clip(x * z.sigma, lo, hi), lam_n * z.sigma * z.inv_n, done, jnp.zeros(k, dt))
+    data = (u_ref, A, b, lo, hi, e_row)
+
+    def merge(out, keep, new):
+        return tuple(jnp.where(keep, o, n) for o, n in zip(out, new, strict=True))
+
+    # Flat tiers, not nested ones: a `when_any` inside another's loop body
+    # cost 9x its work even when it ran nothing.
+    table = _when_any.when_any(_table_rows, ~done, *data, bulk=True)
+    out = merge(out, done, (table[0], table[1], table[2], out[3]))
+    done = done | table[2]
+    slow = _when_any.when_any(_infeasible_rows, ~done, *data, bulk=True)
+    out = merge(out, done, slow[:4])
+    done = done | slow[4]
+    last = _when_any.when_any(_active_set_rows, ~done, *data)
+    out = merge(out, done, last[:4])
     return out + (z.sigma,)
 
 
