@@ -74,17 +74,28 @@ def _time(fn, args, reps):
     return steady, first - steady
 
 
-def run(reps=7):
+def _feasible_problems(n, k):
+    """n instances of `_problems` that the solver reports feasible."""
+    args = _problems(8 * n, k, seed=1)
+    feasible = np.asarray(jax.jit(jax.vmap(qp.solve))(*args)[1].feasible)
+    return tuple(a[feasible][:n] for a in args)
+
+
+def run(reps=7, ks=(1, 2, 3, 4)):
     rows = []
-    for k in (1, 3):
+    for k in ks:
         for batch in (1, 4096):
             args = _problems(batch, k)
+            infeasible = 1 - float(np.mean(jax.jit(jax.vmap(qp.solve))(*args)[1].feasible))
+            feasible_args = _feasible_problems(batch, k)
             for grad in (False, True):
                 ours, c_ours = _time(_ours(grad), args, reps)
+                ours_f, _ = _time(_ours(grad), feasible_args, reps)
                 osqp_reps = max(2, reps // 3) if batch > 1 else reps
                 theirs, c_theirs = _time(_boxosqp(grad), args, osqp_reps)
-                rows.append((k, batch, "solve+VJP" if grad else "solve", batch / ours,
-                             batch / theirs, theirs / ours, c_ours, c_theirs))
+                rows.append((k, batch, "solve+VJP" if grad else "solve", infeasible,
+                             batch / ours, batch / ours_f, batch / theirs, theirs / ours,
+                             c_ours, c_theirs))
                 print(rows[-1], flush=True)
     return rows
 
@@ -94,13 +105,20 @@ def _markdown(rows, command):
              f"Machine: {describe()}. float32, m = {M}, jit(vmap), median of repeated "
              "timed calls after block_until_ready. BoxOSQP: tol 1e-5, implicit diff. "
              "Compile = first call minus steady-state call.", "",
+             "Data: u_ref ~ N(0, 4), rows and offsets ~ N(0, 1), box [-1, 1]^3; the "
+             "\"infeasible\" column is the share of those instances whose box misses the "
+             "rows (the least-violation tiers answer them). \"ours, feasible\" times "
+             "instances of the same law that are feasible, as a shield's usually are. "
+             "k >= 2 is solved in tiers (docs/qp.md): at most one active row in closed "
+             "form, then the enumeration of multi-row active sets, then the infeasible "
+             "ones, each tier only on the instances that need it.", "",
              f"Command: `{command}`", "",
-             "| k | batch | op | ours solves/s | BoxOSQP solves/s | speedup | "
-             "ours compile s | BoxOSQP compile s |",
-             "|---|---|---|---|---|---|---|---|"]
-    for k, n, op, a, b, sp, ca, cb in rows:
-        lines.append(f"| {k} | {n} | {op} | {a:,.0f} | {b:,.0f} | {sp:,.0f}x | "
-                     f"{ca:.2f} | {cb:.2f} |")
+             "| k | batch | op | infeasible | ours solves/s | ours, feasible | "
+             "BoxOSQP solves/s | speedup | ours compile s | BoxOSQP compile s |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for k, n, op, inf, a, af, b, sp, ca, cb in rows:
+        lines.append(f"| {k} | {n} | {op} | {inf:.0%} | {a:,.0f} | {af:,.0f} | {b:,.0f} | "
+                     f"{sp:,.0f}x | {ca:.2f} | {cb:.2f} |")
     return "\n".join(lines)
 
 
@@ -108,8 +126,9 @@ def main():
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--out", default="docs/benchmarks.md")
     p.add_argument("--reps", type=int, default=7)
+    p.add_argument("--ks", default="1,2,3,4", help="row counts, comma-separated")
     a = p.parse_args()
-    rows = run(a.reps)
+    rows = run(a.reps, tuple(int(k) for k in a.ks.split(",")))
     py = os.path.relpath(sys.executable) if ".venv" in sys.executable else "python"
     command = " ".join([py, "-m", "benchmarks.bench_qp", *sys.argv[1:]])
     write_section(a.out, _markdown(rows, command), START, END)

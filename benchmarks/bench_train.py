@@ -20,14 +20,19 @@ from dsrl_jax.experiment.machine import describe
 from dsrl_jax.experiment.runner import seed_keys
 
 START, END = "<!-- bench-train:start -->", "<!-- bench-train:end -->"
+# The multi-row case: dubins1's disc on the straight line to the goal with a
+# disc on either side of it, so that detours pass between two barriers and
+# the shield is a three-row QP.
+THREE_DISCS = ((1.5, 1.5, 0.5), (0.6, 2.4, 0.35), (2.4, 0.6, 0.35))
 
 
-def measure(env: str, shield: str, seeds: int, episodes: int = 2) -> dict:
+def measure(env: str, shield: str, seeds: int, episodes: int = 2, obstacles=None) -> dict:
     # The reference size of the issue's comparison: 2x64 MLPs, batch 128.
+    extra = {"env.obstacles": obstacles} if obstacles else {}
     cfg = configs.get(env).override(shield=shield, warmup_steps=128, episodes=episodes,
                                     **{"ddpg.actor_hidden": (64, 64),
                                        "ddpg.critic_hidden": (64, 64),
-                                       "ddpg.batch_size": 128})
+                                       "ddpg.batch_size": 128}, **extra)
     fns = train.make_train_fns(cfg)
     state = jax.jit(jax.vmap(fns.init))(seed_keys(0, seeds))
     chunk = jax.jit(jax.vmap(fns.run_chunk, in_axes=(0, None, None)), static_argnums=2)
@@ -42,7 +47,7 @@ def measure(env: str, shield: str, seeds: int, episodes: int = 2) -> dict:
     run_s = time.perf_counter() - t
     steps = seeds * episodes * fns.env.horizon
     return {"env": env, "shield": shield, "seeds": seeds, "steps_per_s": steps / run_s,
-            "compile_s": compile_s}
+            "compile_s": compile_s, "rows": len(fns.env.relative_degrees)}
 
 
 def main(argv=None):
@@ -51,13 +56,17 @@ def main(argv=None):
     p.add_argument("--seeds", default="1,8,32,64")
     p.add_argument("--env", default="dubins1")
     p.add_argument("--shields", default="nominal,dsrl")
+    p.add_argument("--three-discs", default="1,8",
+                   help="seed counts to also time with THREE_DISCS (dubins envs; '' for none)")
     args = p.parse_args(argv)
     rows = []
+    three = [int(s) for s in args.three_discs.split(",") if s]
     for shield in args.shields.split(","):
-        for seeds in (int(s) for s in args.seeds.split(",")):
-            r = measure(args.env, shield, seeds)
-            print(r, flush=True)
-            rows.append(r)
+        for obstacles, counts in ((None, args.seeds.split(",")), (THREE_DISCS, three)):
+            for seeds in (int(s) for s in counts):
+                r = measure(args.env, shield, seeds, obstacles=obstacles)
+                print(r, flush=True)
+                rows.append(r)
     lines = [
         "## Training engine (`make bench-train`)",
         "",
@@ -67,13 +76,14 @@ def main(argv=None):
         "with the actor's gradient through the QP shield; `dsrl` adds the end-of-episode "
         "omega ascent (a `jax.grad` through a shielded rollout). Steps/s are the total over "
         "all seeds of one jitted chunk of 2 episodes after warm-up; compile time is "
-        "`lower().compile()` of that chunk.",
+        "`lower().compile()` of that chunk. Rows 3: the same env with the discs "
+        f"{THREE_DISCS} (`benchmarks.bench_train.THREE_DISCS`), a three-row QP.",
         "",
-        "| shield | seeds | env steps/s (total) | steps/s per seed | compile (s) |",
-        "|---|---:|---:|---:|---:|",
+        "| shield | rows | seeds | env steps/s (total) | steps/s per seed | compile (s) |",
+        "|---|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
-        lines.append(f"| {r['shield']} | {r['seeds']} | {r['steps_per_s']:.0f} | "
+        lines.append(f"| {r['shield']} | {r['rows']} | {r['seeds']} | {r['steps_per_s']:.0f} | "
                      f"{r['steps_per_s'] / r['seeds']:.0f} | {r['compile_s']:.1f} |")
     write_section(Path(args.out), "\n".join(lines), START, END)
 

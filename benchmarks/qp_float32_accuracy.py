@@ -1,6 +1,6 @@
 """float32 accuracy of dsrl_jax.qp.solve against its own float64 answer.
 
-Run: .venv/bin/python -m benchmarks.qp_float32_accuracy
+Run: .venv/bin/python -m benchmarks.qp_float32_accuracy [--explain]
 Prints, per (k, m) group of 4,000 random instances (the generator of
 tests/test_qp.py, rounded to float32 first so both precisions see the same
 data), the worst |u32 - u64| on feasible and infeasible instances and, for
@@ -10,6 +10,7 @@ u64's (floored at 1e-6, about 8 float32 eps of the data).
 
 from __future__ import annotations
 
+import argparse
 import sys
 from pathlib import Path
 
@@ -24,7 +25,12 @@ from dsrl_jax import qp  # noqa: E402
 GROUPS = [(2, 2), (2, 3), (2, 6), (3, 2), (3, 3), (3, 6)]
 
 
-def main():
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--explain", action="store_true",
+                   help="after each group, the instances whose excess ratio is above 1e-2: "
+                        "their count, largest float64 violation and largest absolute excess")
+    args = p.parse_args(argv)
     solve = jax.jit(jax.vmap(qp.solve))
     print("| k | m | data | feasible: max err | n > 1e-5 | infeasible | max err | "
           "share err <= 1e-4 | excess violation max | p99 |")
@@ -49,6 +55,12 @@ def main():
                   f"of {feas.sum()} | {inf.sum()} | {err[inf].max():.1e} | "
                   f"{np.mean(err[inf] <= 1e-4):.1%} | {excess.max():.1e} | "
                   f"{np.quantile(excess, 0.99):.1e} |", flush=True)
+            big = excess > 1e-2
+            if args.explain and big.any():
+                absolute = (viol[0] - viol[1])[inf][big]
+                print(f"  excess > 1e-2: {big.sum()} of {inf.sum()}; float64 violation "
+                      f"<= {viol[1][inf][big].max():.1e}, absolute excess "
+                      f"<= {absolute.max():.1e}", flush=True)
 
 
 if __name__ == "__main__":

@@ -10,7 +10,12 @@ methods against rounding, they do not stop a convergent iteration early:
 * k = 1 (the hot path): the 1-D dual is solved in closed form from the 2m
   breakpoints of the piecewise-linear g(λ) = a·clip(u_ref + λa) + b
   (`_qp_one`), with no loop, so jit(vmap) costs no more than the worst case.
-* k >= 2: the Goldfarb-Idnani dual active-set method on rows and bounds
+* k = 2..4 on m <= 4: active sets enumerated in closed form (`_qp_enum`),
+  in tiers that each run only on the instances the earlier ones left
+  (`_when_any`): at most one active row (the clip, each row by `_qp_one`),
+  then two or more, then the infeasible ones; an instance whose best
+  candidate no tier certifies goes to the next item (`_solve_rows`).
+* k >= 2 otherwise: the Goldfarb-Idnani dual active-set method on rows and bounds
   together (`_qp_dual`). Each full step strictly increases the dual
   objective, so no active set repeats: the method is finite, and at most
   (k + 2m) constraints can be added or dropped between repeats of a
@@ -23,9 +28,9 @@ methods against rounding, they do not stop a convergent iteration early:
 Infeasible problems (box ∩ rows empty) return the least-violation action:
 the exact minimiser over the box of sum_j max(0, -(a_j u + b_j))^2, ties
 broken by distance to u_ref. Its slack s* is unique; for k = 1 the answer is
-the box face maximising a·u, for k >= 2 s* comes from Wolfe's finite
-nearest-point method and u from a second projection onto
-box ∩ {A u + b + s* >= 0}. `info.feasible` is then False.
+the box face maximising a·u, for k >= 2 s* comes from enumerating its dual
+(`_qp_enum.least_slack`) or from Wolfe's finite nearest-point method, and u
+from a second projection onto box ∩ {A u + b + s* >= 0}. `info.feasible` is then False.
 
 Failing closed (docs/qp.md): `info.feasible` is True only for well-posed
 data (every entry finite, lo <= hi), a feasible method result, and a check
