@@ -6,7 +6,7 @@ select that runs both branches for every instance; here the batching rule
 instead gathers the flagged instances into chunks and runs `fn` (vmapped)
 on those chunks alone, one chunk per pass of a `lax.while_loop`, so the work
 is at most #flagged + chunk - 1 instances. A batch with nothing flagged
-costs a sort and a scatter. Nested `vmap`s (seeds x batch) flatten into one
+costs a sum and a cond. Nested `vmap`s (seeds x batch) flatten into one
 batch first: the rule calls `when_any` again on the merged axis, so the
 outermost level is the one that runs the loop.
 
@@ -36,14 +36,10 @@ def _compacted(fn, bulk, flag, args):
     n = flag.shape[0]
     chunk = min(n, max(CHUNK, n // BULK) if bulk else CHUNK)
     n_flagged = jnp.sum(flag.astype(jnp.int32))
-    # Flagged instances first, in their order; the tail pads with index n,
-    # which every gather clamps and every scatter drops.
-    order = jnp.argsort(~flag, stable=True)
-    order = jnp.concatenate([order, jnp.full((chunk,), n, order.dtype)])
     out_shape = jax.eval_shape(lambda *a: jax.vmap(fn)(*a), *(a[:chunk] for a in args))
     outs = jax.tree.map(lambda s: jnp.zeros((n,) + s.shape[1:], s.dtype), out_shape)
 
-    def body(carry):
+    def body(carry, order):
         at, outs = carry
         idx = jax.lax.dynamic_slice_in_dim(order, at, chunk)
         valid = at + jnp.arange(chunk) < n_flagged
@@ -54,8 +50,13 @@ def _compacted(fn, bulk, flag, args):
         return at + chunk, outs
 
     def run(outs):
+        # Flagged instances first, in their order; the tail pads with index
+        # n, which every gather clamps and every scatter drops.
+        order = jnp.argsort(~flag, stable=True)
+        order = jnp.concatenate([order, jnp.full((chunk,), n, order.dtype)])
         start = jnp.zeros((), order.dtype)
-        return jax.lax.while_loop(lambda c: c[0] < n_flagged, body, (start, outs))[1]
+        return jax.lax.while_loop(lambda c: c[0] < n_flagged, lambda c: body(c, order),
+                                  (start, outs))[1]
 
     # Behind a cond: XLA hoists the loop-invariant part of a loop body (fn's
     # constants, their broadcasts) out of the loop, where it would run even

@@ -12,7 +12,7 @@ methods against rounding, they do not stop a convergent iteration early:
   (`_qp_one`), with no loop, so jit(vmap) costs no more than the worst case.
 * k = 2..4 on m <= 4: active sets enumerated in closed form (`_qp_enum`),
   in tiers that each run only on the instances the earlier ones left
-  (`_when_any`): at most one active row (the clip, each row by `_qp_one`),
+  (`_when_any`): no active row (the clip), one (each row by `_qp_one`),
   then two or more, then the infeasible ones; an instance whose best
   candidate no tier certifies goes to the next item (`_solve_rows`).
 * k >= 2 otherwise: the Goldfarb-Idnani dual active-set method on rows and bounds
@@ -286,6 +286,14 @@ def _infeasible_rows(u_ref, A, b, lo, hi, e_row):
     return u, lam, feasible, s * z.sigma, certified
 
 
+def _few_rows(u_ref, A, b, lo, hi, e_row):
+    """The enumeration over candidates with at most one tight row (`_table_rows`)."""
+    z = _scale_rows(u_ref, A, b, lo, hi, e_row)
+    x, lam_n, res = _qp_enum.project_few(z.x0, z.An, z.bn, z.lon, z.hin)
+    return (jnp.clip(x * z.sigma, lo, hi), lam_n * z.sigma * z.inv_n,
+            res <= ENUM_EPS * jnp.finfo(u_ref.dtype).eps)
+
+
 def _table_rows(u_ref, A, b, lo, hi, e_row):
     """The enumeration over candidates with two or more tight rows.
 
@@ -313,7 +321,8 @@ def _solve_rows(u_ref, A, b, lo, hi, e_row):
     instances the earlier ones left (`_when_any`), so a batch pays for the
     tiers its instances need:
 
-    1. at most one active row: the clip and each row alone, in closed form;
+    0. no active row: the clip of u_ref, where it satisfies every row;
+    1. one active row: each row alone, in closed form (`_few_rows`);
     2. two or more active rows: the enumeration's table (`_table_rows`);
     3. no feasible candidate: the least-squares slack and the projection
        onto the slackened rows, enumerated (`_infeasible_rows`);
@@ -330,10 +339,13 @@ def _solve_rows(u_ref, A, b, lo, hi, e_row):
     if not _qp_enum.supported(k, m):
         return _active_set_rows(u_ref, A, b, lo, hi, e_row)
     dt = u_ref.dtype
+    tol = ENUM_EPS * jnp.finfo(dt).eps
     z = _scale_rows(u_ref, A, b, lo, hi, e_row)
-    x, lam_n, res = _qp_enum.project_few(z.x0, z.An, z.bn, z.lon, z.hin)
-    done = res <= ENUM_EPS * jnp.finfo(dt).eps
-    out = (jnp.clip(x * z.sigma, lo, hi), lam_n * z.sigma * z.inv_n, done, jnp.zeros(k, dt))
+    # Tier 0, no active row: the clip of u_ref, where it satisfies every row
+    # (most states of a shield, where no barrier is near).
+    x = jnp.clip(z.x0, z.lon, z.hin)
+    done = jnp.max(-(z.An @ x + z.bn)) <= tol
+    out = (jnp.clip(u_ref, lo, hi), jnp.zeros(k, dt), done, jnp.zeros(k, dt))
     data = (u_ref, A, b, lo, hi, e_row)
 
     def merge(out, keep, new):
@@ -341,6 +353,9 @@ def _solve_rows(u_ref, A, b, lo, hi, e_row):
 
     # Flat tiers, not nested ones: a `when_any` inside another's loop body
     # cost 9x its work even when it ran nothing.
+    few = _when_any.when_any(_few_rows, ~done, *data, bulk=True)
+    out = merge(out, done, (few[0], few[1], few[2], out[3]))
+    done = done | few[2]
     table = _when_any.when_any(_table_rows, ~done, *data, bulk=True)
     out = merge(out, done, (table[0], table[1], table[2], out[3]))
     done = done | table[2]
