@@ -24,8 +24,10 @@ slack s* = min_x |max(0, -(A x + b))|: a candidate is a box pattern
 A_SF of full column rank; x_F is the least-squares solution of the rows of
 S on the free coordinates and mu_S = -(A x + b)_S.
 
-Counts for (k, m) = (2, 2), (3, 3), (4, 4): 15, 106 and 576 projection
-candidates; `MAX_CANDIDATES` bounds the size of the enumerated programs.
+Candidates with no row or one row have closed forms (`project_few`); the
+tables hold the rest: for (k, m) = (2, 2), (3, 3), (4, 4), 1, 22 and 235
+projection and 4, 54 and 480 slack candidates (plus the 2^m vertices).
+`supported` bounds k and m, and with them the size of these programs.
 """
 
 from __future__ import annotations
