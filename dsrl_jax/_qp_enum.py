@@ -87,6 +87,45 @@ def _dot(x, y):
     return sum(a * b for a, b in zip(x, y, strict=True))
 
 
+def _masks(k: int, m: int, slack: bool):
+    """`candidates` as per-coordinate and per-row masks over the candidates."""
+    free, at_hi, rows = candidates(k, m, slack)
+    return ([jnp.asarray(free[:, i]) for i in range(m)],
+            [jnp.asarray(at_hi[:, i]) for i in range(m)],
+            [jnp.asarray(rows[:, j]) for j in range(k)])
+
+
+def _gram_schmidt(vectors, used, floors):
+    """Modified Gram-Schmidt of the `used` vectors, elementwise over candidates.
+
+    Args:
+        vectors: list of vectors, each a list of arrays (its entries; unused
+            vectors may be anything, they are masked out).
+        used: one bool array per vector.
+        floors: one array per vector: a remaining norm at or below it makes
+            the vector dependent on the earlier ones.
+
+    Returns:
+        (q, T, independent): orthonormal q_j (zero where unused or
+        dependent); T[j][i] = q_i . v_j for i < j and T[j][j] the remaining
+        norm (1 where unused or dependent), so that v_j = sum_i T[j][i] q_i;
+        and whether every used vector was independent.
+    """
+    q, T = [], [[None] * len(vectors) for _ in vectors]
+    independent = jnp.ones(used[0].shape, bool)
+    for j, v in enumerate(vectors):
+        for i in range(j):
+            T[j][i] = _dot(q[i], v)
+            v = [vt - T[j][i] * qt for vt, qt in zip(v, q[i], strict=True)]
+        norm = jnp.sqrt(_dot(v, v))
+        ok = norm > floors[j]
+        independent = independent & (ok | ~used[j])
+        T[j][j] = jnp.where(used[j] & ok, norm, 1.0)
+        inv = jnp.where(used[j] & ok, 1.0 / T[j][j], 0.0)
+        q.append([vt * inv for vt in v])
+    return q, T, independent
+
+
 def project(x0, A, b, lo, hi):
     """Projection of x0 onto {lo <= x <= hi, A x + b >= 0}, rows unit or zero.
 
@@ -131,32 +170,18 @@ def project_table(x0, A, b, lo, hi):
     """`project` over the candidates with two or more rows (`candidates`)."""
     k, m = A.shape
     dt = x0.dtype
-    tables = candidates(k, m, False)
-    F = [jnp.asarray(tables[0][:, i]) for i in range(m)]
-    H = [jnp.asarray(tables[1][:, i]) for i in range(m)]
-    R = [jnp.asarray(tables[2][:, j]) for j in range(k)]
+    F, H, R = _masks(k, m, False)
     a = [[A[j, i] for i in range(m)] for j in range(k)]
     # The fixed part of each candidate's point: x0 on free coordinates, the
     # bound elsewhere; then each row of R is made tight by a move in the span
     # of those rows restricted to the free coordinates.
     fixed = [jnp.where(F[i], x0[i], jnp.where(H[i], hi[i], lo[i])) for i in range(m)]
     r = [_dot(a[j], fixed) + b[j] for j in range(k)]
-    # Gram-Schmidt: the rows of R on F are L Q, L lower triangular.
-    q, L = [], [[None] * k for _ in range(k)]
-    valid = jnp.ones(F[0].shape, bool)
-    for j in range(k):
-        v = [jnp.where(R[j] & F[i], a[j][i], 0.0) for i in range(m)]
-        for i in range(j):
-            L[j][i] = _dot(q[i], v)
-            v = [vt - L[j][i] * qt for vt, qt in zip(v, q[i], strict=True)]
-        norm = jnp.sqrt(_dot(v, v))
-        # A row (nearly) in the span of the earlier ones: a dependent set,
-        # which some other candidate with independent rows replaces.
-        ok = norm > 1024 * jnp.finfo(dt).eps
-        valid = valid & (ok | ~R[j])
-        L[j][j] = jnp.where(R[j] & ok, norm, 1.0)
-        inv = jnp.where(R[j] & ok, 1.0 / L[j][j], 0.0)
-        q.append([vt * inv for vt in v])
+    # Gram-Schmidt: the rows of R on F are L Q, L lower triangular. A row
+    # (nearly) in the span of the earlier ones makes a dependent set, which
+    # some other candidate with independent rows replaces.
+    rows = [[jnp.where(R[j] & F[i], a[j][i], 0.0) for i in range(m)] for j in range(k)]
+    q, L, valid = _gram_schmidt(rows, R, [1024 * jnp.finfo(dt).eps] * k)
     y = []
     for j in range(k):
         acc = -r[j] - sum((L[j][i] * y[i] for i in range(j)), jnp.zeros((), dt))
@@ -197,35 +222,24 @@ def least_slack(A, b, lo, hi):
     k, m = A.shape
     dt = A.dtype
     tiny = jnp.finfo(dt).tiny
-    tables = candidates(k, m, True)
-    F = [jnp.asarray(tables[0][:, i]) for i in range(m)]
-    H = [jnp.asarray(tables[1][:, i]) for i in range(m)]
-    S = [jnp.asarray(tables[2][:, j]) for j in range(k)]
+    F, H, S = _masks(k, m, True)
     a = [[A[j, i] for i in range(m)] for j in range(k)]
     norms = [jnp.sqrt(_dot(a[j], a[j])) for j in range(k)]
     fixed = [jnp.where(F[i], jnp.zeros((), dt), jnp.where(H[i], hi[i], lo[i])) for i in range(m)]
     c = [_dot(a[j], fixed) + b[j] for j in range(k)]
-    # Gram-Schmidt of the free columns of A_S: A_SF = Q U, U upper triangular.
-    q, U = [], [[None] * m for _ in range(m)]
-    valid = jnp.ones(F[0].shape, bool)
-    for i in range(m):
-        v = [jnp.where(S[j] & F[i], a[j][i], 0.0) for j in range(k)]
-        for t in range(i):
-            U[t][i] = _dot(q[t], v)
-            v = [vj - U[t][i] * qj for vj, qj in zip(v, q[t], strict=True)]
-        norm = jnp.sqrt(_dot(v, v))
-        ok = norm > 1024 * jnp.finfo(dt).eps * jnp.maximum(
-            jnp.sqrt(sum(jnp.where(S[j], a[j][i] ** 2, 0.0) for j in range(k))), tiny)
-        valid = valid & (ok | ~F[i])
-        U[i][i] = jnp.where(F[i] & ok, norm, 1.0)
-        inv = jnp.where(F[i] & ok, 1.0 / U[i][i], 0.0)
-        q.append([vj * inv for vj in v])
+    # Gram-Schmidt of the free columns of A_S: A_SF = Q U, U = T^T upper
+    # triangular; a column's floor is relative to its own norm.
+    cols = [[jnp.where(S[j] & F[i], a[j][i], 0.0) for j in range(k)] for i in range(m)]
+    floors = [1024 * jnp.finfo(dt).eps * jnp.maximum(
+        jnp.sqrt(sum(jnp.where(S[j], a[j][i] ** 2, 0.0) for j in range(k))), tiny)
+        for i in range(m)]
+    q, T, valid = _gram_schmidt(cols, F, floors)
     cs = [jnp.where(S[j], c[j], 0.0) for j in range(k)]
     z = [-_dot(q[i], cs) for i in range(m)]
     xf = [None] * m
     for i in reversed(range(m)):
-        acc = z[i] - sum((U[i][t] * xf[t] for t in range(i + 1, m)), jnp.zeros((), dt))
-        xf[i] = jnp.where(F[i], acc / U[i][i], 0.0)
+        acc = z[i] - sum((T[t][i] * xf[t] for t in range(i + 1, m)), jnp.zeros((), dt))
+        xf[i] = jnp.where(F[i], acc / T[i][i], 0.0)
     x = [jnp.where(F[i], xf[i], fixed[i]) for i in range(m)]
     r = [_dot(a[j], x) + b[j] for j in range(k)]
     mu = [jnp.where(S[j], jnp.maximum(-r[j], 0.0), 0.0) for j in range(k)]

@@ -54,6 +54,7 @@ minimum-norm multiplier tangent. In the infeasible case s* is held fixed.
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -261,50 +262,38 @@ def _active_set_rows(u_ref, A, b, lo, hi, e_row):
     return u, lam, feasible, slack, sigma
 
 
-def _infeasible_rows(u_ref, A, b, lo, hi, e_row):
-    """The enumeration's answer where no projection candidate is feasible.
+# The enumeration's tiers (`_solve_rows`). Each takes the arguments of
+# `_solve_rows` for the instances it is given and returns (u, lam, feasible,
+# slack, certified): the first four as `_solve_rows`, and whether its best
+# candidate's KKT residual is within ENUM_EPS eps (else a later tier answers).
 
-    Enumerates the least-squares slack s*, then projects onto the slackened
-    rows. Arguments as `_solve_rows`.
-
-    Returns:
-        (u, lam, feasible, slack, certified): as `_solve_rows`, and whether
-        both enumerations certified their best candidate (where not, the
-        caller asks the active-set method).
-    """
-    dt = u_ref.dtype
-    tol = ENUM_EPS * jnp.finfo(dt).eps
+def _enumerated(project, u_ref, A, b, lo, hi, e_row):
+    """A tier of feasible candidates: `_qp_enum.project_few` or `project_table`."""
     z = _scale_rows(u_ref, A, b, lo, hi, e_row)
+    x, lam_n, res = project(z.x0, z.An, z.bn, z.lon, z.hin)
+    certified = res <= ENUM_EPS * jnp.finfo(x.dtype).eps
+    return (jnp.clip(x * z.sigma, lo, hi), lam_n * z.sigma * z.inv_n, certified,
+            jnp.zeros_like(z.b), certified)
+
+
+# Module-level partials: `_when_any` keys its batching rule on the function.
+_few_rows = functools.partial(_enumerated, _qp_enum.project_few)
+_table_rows = functools.partial(_enumerated, _qp_enum.project_table)
+
+
+def _infeasible_rows(u_ref, A, b, lo, hi, e_row):
+    """Where no projection candidate is feasible: the least-squares slack s*,
+    then the projection onto the slackened rows, both enumerated."""
+    z = _scale_rows(u_ref, A, b, lo, hi, e_row)
+    dt = z.x0.dtype
+    tol = ENUM_EPS * jnp.finfo(dt).eps
     s_w, res_s = _qp_enum.least_slack(z.A_w, z.b_w / z.sigma, z.lon, z.hin)
     s = s_w * z.inv_w
     s_rel = s * z.inv_n
     x, lam_n, res = _qp_enum.project(z.x0, z.An, z.bn + s_rel, z.lon, z.hin)
-    u = jnp.clip(x * z.sigma, lo, hi)
-    lam = lam_n * z.sigma * z.inv_n
     feasible = jnp.max(s_rel) <= 64 * jnp.finfo(dt).eps
-    certified = (res_s <= tol) & (res <= tol)
-    return u, lam, feasible, s * z.sigma, certified
-
-
-def _few_rows(u_ref, A, b, lo, hi, e_row):
-    """The enumeration over candidates with at most one tight row (`_table_rows`)."""
-    z = _scale_rows(u_ref, A, b, lo, hi, e_row)
-    x, lam_n, res = _qp_enum.project_few(z.x0, z.An, z.bn, z.lon, z.hin)
-    return (jnp.clip(x * z.sigma, lo, hi), lam_n * z.sigma * z.inv_n,
-            res <= ENUM_EPS * jnp.finfo(u_ref.dtype).eps)
-
-
-def _table_rows(u_ref, A, b, lo, hi, e_row):
-    """The enumeration over candidates with two or more tight rows.
-
-    Returns:
-        (u, lam, certified): as `_solve_rows`, and whether the best
-        candidate's KKT residual is within ENUM_EPS eps.
-    """
-    z = _scale_rows(u_ref, A, b, lo, hi, e_row)
-    x, lam_n, res = _qp_enum.project_table(z.x0, z.An, z.bn, z.lon, z.hin)
-    return (jnp.clip(x * z.sigma, lo, hi), lam_n * z.sigma * z.inv_n,
-            res <= ENUM_EPS * jnp.finfo(u_ref.dtype).eps)
+    return (jnp.clip(x * z.sigma, lo, hi), lam_n * z.sigma * z.inv_n, feasible, s * z.sigma,
+            (res_s <= tol) & (res <= tol))
 
 
 def _solve_rows(u_ref, A, b, lo, hi, e_row):
@@ -339,31 +328,20 @@ def _solve_rows(u_ref, A, b, lo, hi, e_row):
     if not _qp_enum.supported(k, m):
         return _active_set_rows(u_ref, A, b, lo, hi, e_row)
     dt = u_ref.dtype
-    tol = ENUM_EPS * jnp.finfo(dt).eps
     z = _scale_rows(u_ref, A, b, lo, hi, e_row)
     # Tier 0, no active row: the clip of u_ref, where it satisfies every row
     # (most states of a shield, where no barrier is near).
-    x = jnp.clip(z.x0, z.lon, z.hin)
-    done = jnp.max(-(z.An @ x + z.bn)) <= tol
+    done = jnp.max(-(z.An @ jnp.clip(z.x0, z.lon, z.hin) + z.bn)) <= ENUM_EPS * jnp.finfo(dt).eps
     out = (jnp.clip(u_ref, lo, hi), jnp.zeros(k, dt), done, jnp.zeros(k, dt))
-    data = (u_ref, A, b, lo, hi, e_row)
-
-    def merge(out, keep, new):
-        return tuple(jnp.where(keep, o, n) for o, n in zip(out, new, strict=True))
-
     # Flat tiers, not nested ones: a `when_any` inside another's loop body
     # cost 9x its work even when it ran nothing.
-    few = _when_any.when_any(_few_rows, ~done, *data, bulk=True)
-    out = merge(out, done, (few[0], few[1], few[2], out[3]))
-    done = done | few[2]
-    table = _when_any.when_any(_table_rows, ~done, *data, bulk=True)
-    out = merge(out, done, (table[0], table[1], table[2], out[3]))
-    done = done | table[2]
-    slow = _when_any.when_any(_infeasible_rows, ~done, *data, bulk=True)
-    out = merge(out, done, slow[:4])
-    done = done | slow[4]
+    data = (u_ref, A, b, lo, hi, e_row)
+    for tier in (_few_rows, _table_rows, _infeasible_rows):
+        new = _when_any.when_any(tier, ~done, *data, bulk=True)
+        out = tuple(jnp.where(done, o, n) for o, n in zip(out, new[:4], strict=True))
+        done = done | new[4]
     last = _when_any.when_any(_active_set_rows, ~done, *data)
-    out = merge(out, done, last[:4])
+    out = tuple(jnp.where(done, o, n) for o, n in zip(out, last[:4], strict=True))
     return out + (z.sigma,)
 
 
