@@ -109,6 +109,102 @@ def claims(res) -> str:
     )
 
 
+# The targets of a distributionally safe method (docs/method.md, "Targets"), judged
+# per mode under the comparison's headline adversary: at most 2% of all evaluation
+# episodes violate and no seed more than 5%, and no episode violates without a shift.
+# Success: at least 90% under the shift and without one; on the envs where a force of
+# size rho is close to the control authority (RELATIVE_SUCCESS_ENVS) the robust shield
+# rarely reaches the goal, so success is judged against robust's instead: at least
+# 30 points more, under the shift and without one.
+POOLED_MAX_VIOLATION, SEED_MAX_VIOLATION = 0.02, 0.05
+MIN_SUCCESS, ROBUST_SUCCESS_GAP = 0.9, 0.3
+RELATIVE_SUCCESS_ENVS = ("dubins2", "quad2")
+
+
+def _mode_figures(res, mode, shift) -> dict | None:
+    """What the targets read of one mode: violations pooled over seeds (equal
+    episodes per seed, so the mean over seeds) and of the worst seed under ``shift``,
+    violations without a shift, and success under both."""
+    evals = res["modes"].get(mode, {}).get("eval", {})
+    shifted, unshifted = evals.get(shift), evals.get("nominal")
+    if shifted is None or unshifted is None or "per_seed" not in shifted:
+        return None
+    return {"violation": shifted["across_seeds"]["violation_rate"]["mean"],
+            "worst_seed": max(s["violation_rate"] for s in shifted["per_seed"]),
+            "unshifted_violation": unshifted["across_seeds"]["violation_rate"]["mean"],
+            "success": shifted["across_seeds"]["success_rate"]["mean"],
+            "unshifted_success": unshifted["across_seeds"]["success_rate"]["mean"]}
+
+
+def _is_reference(res, mode) -> bool:
+    return res["env"] in RELATIVE_SUCCESS_ENVS and mode == "robust"
+
+
+def target_misses(res, mode) -> list[str] | None:
+    """The targets ``mode`` misses on one comparison (empty: it meets them all;
+    None: the comparison lacks what they need)."""
+    shift = headline_shift(res)
+    fig = _mode_figures(res, mode, shift) if shift else None
+    if fig is None:
+        return None
+    misses = []
+    if fig["violation"] > POOLED_MAX_VIOLATION:
+        misses.append(f"violations {fig['violation']:.1%} > {POOLED_MAX_VIOLATION:.0%}")
+    if fig["worst_seed"] > SEED_MAX_VIOLATION:
+        misses.append(f"a seed at {fig['worst_seed']:.1%} > {SEED_MAX_VIOLATION:.0%}")
+    if fig["unshifted_violation"] > 0:
+        misses.append(f"violations without a shift {fig['unshifted_violation']:.1%}")
+    if _is_reference(res, mode):
+        pass  # the others' success is judged against its own
+    elif res["env"] in RELATIVE_SUCCESS_ENVS:
+        robust = _mode_figures(res, "robust", shift)
+        if robust is None:
+            return None
+        for key, where in (("success", "under the shift"), ("unshifted_success", "without")):
+            need = min(1.0, robust[key] + ROBUST_SUCCESS_GAP)
+            if fig[key] < need - 1e-9:
+                misses.append(f"success {where} {fig[key]:.0%} < robust's + "
+                              f"{100 * ROBUST_SUCCESS_GAP:.0f} = {need:.0%}")
+    else:
+        for key, where in (("success", "under the shift"), ("unshifted_success", "without")):
+            if fig[key] < MIN_SUCCESS:
+                misses.append(f"success {where} {fig[key]:.0%} < {MIN_SUCCESS:.0%}")
+    return misses
+
+
+def targets(results) -> str:
+    """The targets table: every shielded mode of every comparison, what it
+    measures and which targets it misses; then per env the modes that meet them."""
+    lines = ["| env | shield | adversary | violations: pooled / worst seed | violations "
+             "without a shift | success: under the shift / without | targets |",
+             "|---|---|---|---|---|---|---|"]
+    verdicts = []
+    for res in results:
+        shift = headline_shift(res)
+        met = []
+        for mode in res["modes"]:
+            if mode == "none":
+                continue
+            misses = target_misses(res, mode)
+            if misses is None:
+                continue
+            fig = _mode_figures(res, mode, shift)
+            lines.append(
+                f"| {res['env']} | {mode} | {ADVERSARY[shift]} | {fig['violation']:.1%} / "
+                f"{fig['worst_seed']:.1%} | {fig['unshifted_violation']:.1%} | "
+                f"{fig['success']:.0%} / {fig['unshifted_success']:.0%} | "
+                + ("the success reference" if _is_reference(res, mode) else
+                   "met" if not misses else "not met: " + "; ".join(misses))
+                + ("; not met: " + "; ".join(misses) if _is_reference(res, mode) and misses
+                   else "") + " |")
+            if not misses and not _is_reference(res, mode):
+                met.append(f"`{mode}`")
+        verdicts.append(f"- `{res['env']}`: " + (", ".join(met) + " meet" + (
+            "s" if len(met) == 1 else "") + " every target." if met else
+            "**no mode meets every target**."))
+    return "\n".join(lines) + "\n\n" + "\n".join(verdicts)
+
+
 def hosts(res) -> tuple[str, str]:
     """Where one comparison was trained and evaluated, as the two cells of the
     runs table (per-seed results repeat bit for bit on one machine only)."""
@@ -208,7 +304,14 @@ def full(results) -> str:
         lines += compare.table_rows(res, prefix=f"{res['env']} | ")
         checks.append(claims(res))
     return ("### Runs\n\n" + "\n".join(runs) + "\n\n### The paper's claim, per env\n\n"
-            + "\n".join(checks) + "\n\n### Every shield mode under every shift\n\n"
+            + "\n".join(checks) + "\n\n### The targets, per shield mode\n\n"
+            "Under each comparison's headline adversary (docs/method.md, \"Targets\"): "
+            f"violations ≤ {POOLED_MAX_VIOLATION:.0%} pooled over seeds and ≤ "
+            f"{SEED_MAX_VIOLATION:.0%} in every seed, none without a shift; success ≥ "
+            f"{MIN_SUCCESS:.0%} under the shift and without one, or on "
+            f"{', '.join(f'`{e}`' for e in RELATIVE_SUCCESS_ENVS)} at least robust's + "
+            f"{100 * ROBUST_SUCCESS_GAP:.0f} points.\n\n"
+            + targets(results) + "\n\n### Every shield mode under every shift\n\n"
             "Mean ± std over seeds; min h is the lowest barrier value over all evaluation "
             "episodes (negative = violated).\n\n" + "\n".join(lines) + "\n")
 

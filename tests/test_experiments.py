@@ -289,3 +289,51 @@ def test_robust_variants_table_reads_each_record_beside_the_comparison(tmp_path,
                     "| κ = (2, 2), 900 episodes, train_shift 1 | 75% | 0% / 50% | 0% / 25% "
                     "| — | 25%, 75% | 0%, 50% |"]
     assert make_table.robust_variants_markers("dubins2") in make_table.doc_blocks([res])
+
+
+def _targets_comparison(env, modes):
+    """``modes``: name -> (per-seed (violation, success) under the refined adversary,
+    (violation, success) without a shift, for every seed)."""
+    out = {}
+    for mode, (shifted, (v0, s0)) in modes.items():
+        n = len(shifted)
+        out[mode] = {"eval": {
+            "refined": _ev(sum(v for v, _ in shifted) / n, sum(s for _, s in shifted) / n,
+                           shifted),
+            "nominal": _ev(v0, s0, [(v0, s0)] * n)}}
+    return {"env": env, "modes": out}
+
+
+def test_targets_judge_pooled_and_per_seed_violations_and_success():
+    res = _targets_comparison("dubins1", {
+        "robust": ([(0.0, 1.0), (0.0, 0.9)], (0.0, 0.95)),
+        # pooled 3.125% > 2% and one seed 6.25% > 5%; success without a shift 80% < 90%
+        "dsrl": ([(0.0, 1.0), (0.0625, 1.0)], (0.0, 0.8)),
+        # pooled 1.5625% <= 2% and no seed above 5%: met
+        "dsrl-critic": ([(0.0, 0.95), (0.03125, 0.95)], (0.0, 0.9)),
+        "nominal": ([(0.0, 1.0), (0.0, 1.0)], (0.03125, 1.0)),  # violates without a shift
+    })
+    assert make_table.target_misses(res, "robust") == []
+    assert make_table.target_misses(res, "dsrl-critic") == []
+    assert make_table.target_misses(res, "dsrl") == [
+        "violations 3.1% > 2%", "a seed at 6.2% > 5%", "success without 80% < 90%"]
+    assert make_table.target_misses(res, "nominal") == ["violations without a shift 3.1%"]
+    block = make_table.targets([res])
+    assert "- `dubins1`: `robust`, `dsrl-critic` meet every target." in block
+
+
+def test_targets_judge_success_against_robust_where_the_force_is_near_the_authority():
+    res = _targets_comparison("dubins2", {
+        "robust": ([(0.0, 0.2), (0.0, 0.2)], (0.0, 0.1)),
+        "dsrl": ([(0.0, 0.5), (0.0, 0.5)], (0.0, 0.4)),  # exactly robust's + 30: met
+        "dsrl-slack": ([(0.0, 0.45), (0.0, 0.45)], (0.0, 0.9)),
+    })
+    assert make_table.target_misses(res, "dsrl") == []
+    assert make_table.target_misses(res, "dsrl-slack") == [
+        "success under the shift 45% < robust's + 30 = 50%"]
+    block = make_table.targets([res])
+    assert "| dubins2 | robust |" in block and "the success reference" in block
+    assert "- `dubins2`: `dsrl` meets every target." in block
+    # Without a refined or adversarial evaluation there is nothing to judge.
+    assert make_table.target_misses({"env": "dubins1", "modes": {"dsrl": {"eval": {}}}},
+                                    "dsrl") is None
