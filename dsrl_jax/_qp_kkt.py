@@ -91,14 +91,59 @@ def psd_solve(G: jax.Array, y: jax.Array, rows: jax.Array) -> jax.Array:
         g = Gs[0, 0]
         x = jnp.where(g > 0.5, (scale * y) / jnp.where(g > 0.5, g, 1.0), 0.0)
         return x * scale
-    evals, vecs = jnp.linalg.eigh(Gs)
-    cutoff = k * 64 * jnp.finfo(G.dtype).eps * jnp.maximum(jnp.max(evals), 1.0)
-    inv = jnp.where(evals > cutoff, 1.0 / jnp.where(evals > cutoff, evals, 1.0), 0.0)
     ys = jnp.where(rows, scale * y, 0.0)
-    x = vecs @ (inv * (vecs.T @ ys))
-    # One step of iterative refinement recovers the accuracy eigh loses.
-    x = x + vecs @ (inv * (vecs.T @ (ys - Gs @ x)))
+    if k <= SMALL_K:
+        solve = _ldl_solver(Gs, rows, k * 64 * jnp.finfo(G.dtype).eps)
+    else:
+        evals, vecs = jnp.linalg.eigh(Gs)
+        cutoff = k * 64 * jnp.finfo(G.dtype).eps * jnp.maximum(jnp.max(evals), 1.0)
+        inv = jnp.where(evals > cutoff, 1.0 / jnp.where(evals > cutoff, evals, 1.0), 0.0)
+        solve = lambda r: vecs @ (inv * (vecs.T @ r))  # noqa: E731
+    x = solve(ys)
+    # One step of iterative refinement recovers the accuracy the factorisation loses.
+    x = x + solve(ys - Gs @ x)
     return jnp.where(rows, x * scale, 0.0)
+
+
+# Up to this many rows the Gram system is factorised by the unrolled LDL^T below
+# (a few dozen scalar operations) instead of a LAPACK eigendecomposition, which
+# costs about a microsecond per instance on a CPU whatever its size.
+SMALL_K = 4
+
+
+def _ldl_solver(Gs: jax.Array, rows: jax.Array, cutoff):
+    """A solver of ``Gs x = r`` on the ``rows`` mask by LDL^T with dropped pivots.
+
+    ``Gs`` is a Jacobi-scaled Gram matrix (unit diagonal on ``rows``). Pivot j is
+    the squared distance of scaled row j from the span of the rows before it, so
+    a pivot at or below ``cutoff`` marks a row dependent on earlier ones: its
+    unknown is set to 0. For a consistent right-hand side (the derivative's, which
+    lies in the rows' span) the result solves the system exactly, and ``M^T x``,
+    all that the solution's tangent uses, is the same as the pseudo-inverse's.
+    """
+    k = Gs.shape[0]
+    L = [[None] * k for _ in range(k)]
+    d, ok = [], []
+    for j in range(k):
+        dj = Gs[j, j] - sum(L[j][p] * L[j][p] * d[p] for p in range(j))
+        okj = rows[j] & (dj > cutoff)
+        inv = jnp.where(okj, 1.0 / jnp.where(okj, dj, 1.0), 0.0)
+        d.append(jnp.where(okj, dj, 0.0))
+        ok.append(inv)
+        for i in range(j + 1, k):
+            L[i][j] = (Gs[i, j] - sum(L[i][p] * L[j][p] * d[p] for p in range(j))) * inv
+
+    def solve(r):
+        z = []
+        for j in range(k):
+            z.append(r[j] - sum(L[j][p] * z[p] for p in range(j)))
+        w = [z[j] * ok[j] for j in range(k)]
+        x = [None] * k
+        for j in reversed(range(k)):
+            x[j] = w[j] - sum(L[i][j] * x[i] for i in range(j + 1, k))
+        return jnp.stack(x)
+
+    return solve
 
 
 def polish(u_ref, A, b, lo, hi, rows, free, clo):
