@@ -142,6 +142,28 @@ def project(x0, A, b, lo, hi):
     return tuple(jnp.where(first, f, t) for f, t in zip(few, table, strict=True))
 
 
+def project_worst_row(x0, A, b, lo, hi):
+    """The one-row closed form for the row that clip(x0) violates most.
+
+    Where a single row is active at the solution it is usually the one the
+    clip of x0 violates most (unit rows: by the largest distance), and one
+    closed form then answers it: a k-th of `project_few`'s work. Its residual
+    is the other rows' violation; where it is not certified `project_few`
+    tries every row.
+    """
+    k, _ = A.shape
+    dt = x0.dtype
+    gap = -(A @ jnp.clip(x0, lo, hi) + b)
+    pick = jax.nn.one_hot(jnp.argmax(gap), k, dtype=dt)
+    # A weighted sum, not a gather: exact (one weight is 1, the others 0).
+    a, b_j = pick @ A, pick @ b
+    x, lam, _ = _qp_one.solve_one(x0, a, b_j, lo, hi, _qp_kkt.row_scale(a[None])[0])
+    res = jnp.maximum(jnp.max(-(A @ x + b)), 0.0)
+    reached = lam < jnp.sqrt(jnp.finfo(dt).max)  # as in `project_few`
+    res = jnp.where(jnp.isnan(res) | ~reached, jnp.inf, res)
+    return x, pick * lam, res
+
+
 def project_few(x0, A, b, lo, hi):
     """`project` over the candidates with fewer than two rows, in closed form.
 

@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 from jax.custom_batching import custom_vmap
 
-CHUNK = 64
+CHUNK = 16
 BULK = 8
 
 

@@ -262,14 +262,15 @@ def _active_set_rows(u_ref, A, b, lo, hi, e_row):
     return u, lam, feasible, slack, sigma
 
 
-# The enumeration's tiers (`_solve_rows`). Each takes the arguments of
-# `_solve_rows` for the instances it is given and returns (u, lam, feasible,
-# slack, certified): the first four as `_solve_rows`, and whether its best
-# candidate's KKT residual is within ENUM_EPS eps (else a later tier answers).
+# The enumeration's tiers (`_solve_rows`). Each takes the box and the scaled
+# data (`_Scaled`'s fields, computed once per instance) of the instances it is
+# given and returns (u, lam, feasible, slack, certified): the first four as
+# `_solve_rows`, and whether its best candidate's KKT residual is within
+# ENUM_EPS eps (else a later tier answers).
 
-def _enumerated(project, u_ref, A, b, lo, hi, e_row):
+def _enumerated(project, lo, hi, *scaled):
     """A tier of feasible candidates: `_qp_enum.project_few` or `project_table`."""
-    z = _scale_rows(u_ref, A, b, lo, hi, e_row)
+    z = _Scaled(*scaled)
     x, lam_n, res = project(z.x0, z.An, z.bn, z.lon, z.hin)
     certified = res <= ENUM_EPS * jnp.finfo(x.dtype).eps
     return (jnp.clip(x * z.sigma, lo, hi), lam_n * z.sigma * z.inv_n, certified,
@@ -277,14 +278,15 @@ def _enumerated(project, u_ref, A, b, lo, hi, e_row):
 
 
 # Module-level partials: `_when_any` keys its batching rule on the function.
+_worst_row = functools.partial(_enumerated, _qp_enum.project_worst_row)
 _few_rows = functools.partial(_enumerated, _qp_enum.project_few)
 _table_rows = functools.partial(_enumerated, _qp_enum.project_table)
 
 
-def _infeasible_rows(u_ref, A, b, lo, hi, e_row):
+def _infeasible_rows(lo, hi, *scaled):
     """Where no projection candidate is feasible: the least-squares slack s*,
     then the projection onto the slackened rows, both enumerated."""
-    z = _scale_rows(u_ref, A, b, lo, hi, e_row)
+    z = _Scaled(*scaled)
     dt = z.x0.dtype
     tol = ENUM_EPS * jnp.finfo(dt).eps
     s_w, res_s = _qp_enum.least_slack(z.A_w, z.b_w / z.sigma, z.lon, z.hin)
@@ -294,6 +296,14 @@ def _infeasible_rows(u_ref, A, b, lo, hi, e_row):
     feasible = jnp.max(s_rel) <= 64 * jnp.finfo(dt).eps
     return (jnp.clip(x * z.sigma, lo, hi), lam_n * z.sigma * z.inv_n, feasible, s * z.sigma,
             (res_s <= tol) & (res <= tol))
+
+
+# The tiers after the clip, in order, and whether each runs only on the
+# instances the earlier ones left (gathered by `_when_any`) or on all of them:
+# the worst row's closed form answers most instances a shield meets that the
+# clip does not, and there gathering them would cost more than it saves.
+_TIERS = ((_worst_row, False), (_table_rows, True), (_few_rows, True),
+          (_infeasible_rows, True))
 
 
 def _solve_rows(u_ref, A, b, lo, hi, e_row):
@@ -311,11 +321,14 @@ def _solve_rows(u_ref, A, b, lo, hi, e_row):
     tiers its instances need:
 
     0. no active row: the clip of u_ref, where it satisfies every row;
-    1. one active row: each row alone, in closed form (`_few_rows`);
+    1. one active row, the one the clip violates most: its closed form
+       (`_worst_row`, run on every instance);
     2. two or more active rows: the enumeration's table (`_table_rows`);
-    3. no feasible candidate: the least-squares slack and the projection
+    3. one active row that is not the most violated: each row alone, in
+       closed form (`_few_rows`);
+    4. no feasible candidate: the least-squares slack and the projection
        onto the slackened rows, enumerated (`_infeasible_rows`);
-    4. a residual that rounding keeps above the tolerance: the active-set
+    5. a residual that rounding keeps above the tolerance: the active-set
        method (`_active_set_rows`).
 
     Other shapes go to the active-set method directly.
@@ -335,12 +348,12 @@ def _solve_rows(u_ref, A, b, lo, hi, e_row):
     out = (jnp.clip(u_ref, lo, hi), jnp.zeros(k, dt), done, jnp.zeros(k, dt))
     # Flat tiers, not nested ones: a `when_any` inside another's loop body
     # cost 9x its work even when it ran nothing.
-    data = (u_ref, A, b, lo, hi, e_row)
-    for tier in (_few_rows, _table_rows, _infeasible_rows):
-        new = _when_any.when_any(tier, ~done, *data, bulk=True)
+    data = (lo, hi, *z)
+    for tier, gathered in _TIERS:
+        new = _when_any.when_any(tier, ~done, *data, bulk=True) if gathered else tier(*data)
         out = tuple(jnp.where(done, o, n) for o, n in zip(out, new[:4], strict=True))
         done = done | new[4]
-    last = _when_any.when_any(_active_set_rows, ~done, *data)
+    last = _when_any.when_any(_active_set_rows, ~done, u_ref, A, b, lo, hi, e_row)
     out = tuple(jnp.where(done, o, n) for o, n in zip(out, last[:4], strict=True))
     return out + (z.sigma,)
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from dsrl_jax import _qp_dual, _qp_enum, _when_any, qp
+from dsrl_jax import _qp_dual, _qp_enum, _qp_kkt, _when_any, qp
 from tests.test_qp import batched_solve, kkt_residuals, make_instances
 
 # ---------------------------------------------------------------- _when_any
@@ -164,3 +164,37 @@ def test_enumerated_shapes():
     assert _qp_enum.supported(2, 2) and _qp_enum.supported(4, 4)
     assert not _qp_enum.supported(1, 3)
     assert not _qp_enum.supported(5, 2) and not _qp_enum.supported(2, 5)
+
+
+def test_each_tier_is_reached_and_answers_as_clarabel_does():
+    """`qp._solve_rows` answers an instance by the first tier that certifies it:
+    the clip, the most violated row alone, two rows (the table), a row that is
+    not the most violated alone, or the infeasible tier. On generic (k, m) =
+    (2, 2) data every tier is the first for some instances (about 0.3% reach
+    the third, "another row alone"), and on each tier's instances qp.solve is
+    the projection (Clarabel; 1e-8 as above)."""
+    rng = np.random.default_rng(7)
+    n, k, m = 20000, 2, 2
+    u, A, b = rng.normal(size=(n, m)) * 2, rng.normal(size=(n, k, m)), rng.normal(size=(n, k))
+    lo, hi = -np.ones((n, m)), np.ones((n, m))
+    with jax.enable_x64(True):
+        e_row = jax.vmap(lambda A, b: _qp_kkt.binade(
+            jnp.max(jnp.abs(jnp.concatenate([A, b[:, None]], 1)), 1)))(A, b)
+        c = 2.0 ** (-e_row)
+        z = jax.vmap(qp._scale_rows)(u, A * c[..., None], b * c, lo, hi, e_row)
+        done = np.asarray(jax.vmap(lambda z: jnp.max(-(z.An @ jnp.clip(z.x0, z.lon, z.hin)
+                                                      + z.bn)) <= qp.ENUM_EPS * 2.0 ** -52)(z))
+        first = np.where(done, 0, -1)
+        for t, (tier, _) in enumerate(qp._TIERS, start=1):
+            certified = np.asarray(jax.jit(jax.vmap(tier))(lo, hi, *z)[4])
+            first = np.where((first < 0) & certified, t, first)
+        x, info = batched_solve(u, A, b, lo, hi)
+        x, feasible = np.asarray(x), np.asarray(info.feasible)
+    for t in range(len(qp._TIERS) + 1):
+        chosen = np.flatnonzero(first == t)
+        assert chosen.size > 0, f"no instance reaches tier {t}"
+        for i in chosen[:10]:
+            ref = _clarabel(u[i], A[i], b[i], lo[i], hi[i])
+            assert (ref is None) == (not feasible[i]), (t, i)
+            if ref is not None:
+                assert np.abs(x[i] - ref).max() <= 1e-8, (t, i)
