@@ -16,14 +16,11 @@ import jax.numpy as jnp
 
 from benchmarks.report import write_section
 from dsrl_jax import configs, train
+from dsrl_jax.envs.dubins import THREE_DISCS  # the multi-row case: the dubins1_discs env
 from dsrl_jax.experiment.machine import describe
 from dsrl_jax.experiment.runner import seed_keys
 
 START, END = "<!-- bench-train:start -->", "<!-- bench-train:end -->"
-# The multi-row case: dubins1's disc on the straight line to the goal with a
-# disc on either side of it, so that detours pass between two barriers and
-# the shield is a three-row QP.
-THREE_DISCS = ((1.5, 1.5, 0.5), (0.6, 2.4, 0.35), (2.4, 0.6, 0.35))
 
 
 def measure(env: str, shield: str, seeds: int, episodes: int = 2, obstacles=None) -> dict:
@@ -77,7 +74,8 @@ def main(argv=None):
         "omega ascent (a `jax.grad` through a shielded rollout). Steps/s are the total over "
         "all seeds of one jitted chunk of 2 episodes after warm-up; compile time is "
         "`lower().compile()` of that chunk. Rows 3: the same env with the discs "
-        f"{THREE_DISCS} (`benchmarks.bench_train.THREE_DISCS`), a three-row QP.",
+        f"{THREE_DISCS} (`dsrl_jax.envs.dubins.THREE_DISCS`, the `dubins1_discs` env), "
+        "a three-row QP.",
         "",
         "| shield | rows | seeds | env steps/s (total) | steps/s per seed | compile (s) |",
         "|---|---:|---:|---:|---:|---:|",

@@ -256,6 +256,13 @@ _DEFAULTS: dict[str, dict[str, Any]] = {
         "ddpg": {"noise_std": 0.2, "grad_clip_norm": 10.0, "actor_lr": 3e-4,
                  "critic_hidden": (256, 256)},
     },
+    # dubins1's settings among three discs (envs.dubins.THREE_DISCS).
+    "dubins1_discs": {
+        "episodes": 150,
+        "env": {"goal_tolerance": 0.3, "distance_power": 1.0},
+        "ddpg": {"noise_std": 0.2, "grad_clip_norm": 10.0, "actor_lr": 3e-4,
+                 "critic_hidden": (256, 256)},
+    },
     # Second order: dt 0.1 over 100 steps (the same 10 s, kappa*dt = 0.1) halves
     # the steps the value has to propagate over; gamma 0.98 and actor lr 1e-4
     # against a late collapse at 3e-4; a wider start box (the obstacle still

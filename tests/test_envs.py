@@ -16,8 +16,22 @@ from dsrl_jax.envs.dubins import rotation
 NAMES = ("dubins1", "dubins2", "quad", "quad2")
 
 
-def test_names_are_the_four_systems_and_the_probe():
-    assert envs.names() == (*NAMES, "probe")
+def test_names_are_the_four_systems_the_three_disc_field_and_the_probe():
+    assert envs.names() == (*NAMES, "dubins1_discs", "probe")
+
+
+def test_three_disc_field_is_dubins1_with_three_barriers():
+    """dubins1_discs is dubins1's car among three discs: the same vector field,
+    one relative-degree-1 barrier per disc, h_j = |p - c_j|^2 - r_j^2, so its
+    shield is a three-row QP."""
+    one, three = envs.make("dubins1"), envs.make("dubins1_discs")
+    assert three.relative_degrees == (1, 1, 1)
+    x = jnp.array([0.9, 1.8, 0.4])
+    np.testing.assert_array_equal(np.asarray(one.dynamics(x)[1]), np.asarray(three.dynamics(x)[1]))
+    expected = [(0.9 - cx) ** 2 + (1.8 - cy) ** 2 - r ** 2 for cx, cy, r in three.config.obstacles]
+    np.testing.assert_allclose(np.asarray(three.barriers(x)), expected, rtol=1e-6)
+    assert len(three.config.obstacles) == 3
+    assert three.config.obstacles[0] == one.config.obstacles[0]
 
 
 # ---------------------------------------------------------------- the equations

@@ -136,6 +136,26 @@ class Dubins1(_DubinsBase):
         return -self._position_cost(x_next)
 
 
+# dubins1's disc on the straight line to the goal with a smaller disc on either
+# side of it: every detour passes between two barriers, so the shield is a
+# three-row QP (the multi-row case of `dsrl_jax.qp`).
+THREE_DISCS = ((1.5, 1.5, 0.5), (0.6, 2.4, 0.35), (2.4, 0.6, 0.35))
+
+
+@dataclasses.dataclass(frozen=True)
+class Dubins1DiscsConfig(Dubins1Config):
+    """`Dubins1Config` among the three discs of `THREE_DISCS`."""
+
+    obstacles: tuple[tuple[float, float, float], ...] = THREE_DISCS
+
+
+class Dubins1Discs(Dubins1):
+    """The first-order car among three discs: three barriers, one row each."""
+
+    name = "dubins1_discs"
+    config_cls = Dubins1DiscsConfig
+
+
 @dataclasses.dataclass(frozen=True)
 class Dubins2Config(DubinsConfig):
     """Second-order car, state (px, py, theta, vx, vy, omega), world-frame rates.
