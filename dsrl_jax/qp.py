@@ -269,7 +269,8 @@ def _active_set_rows(u_ref, A, b, lo, hi, e_row):
 # ENUM_EPS eps (else a later tier answers).
 
 def _enumerated(project, lo, hi, *scaled):
-    """A tier of feasible candidates: `_qp_enum.project_few` or `project_table`."""
+    """A tier of feasible candidates: `_qp_enum.project_worst_row`, `project_few` or
+    `project_table`."""
     z = _Scaled(*scaled)
     x, lam_n, res = project(z.x0, z.An, z.bn, z.lon, z.hin)
     certified = res <= ENUM_EPS * jnp.finfo(x.dtype).eps
