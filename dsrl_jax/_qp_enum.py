@@ -158,10 +158,18 @@ def project_worst_row(x0, A, b, lo, hi):
     # A weighted sum, not a gather: exact (one weight is 1, the others 0).
     a, b_j = pick @ A, pick @ b
     x, lam, _ = _qp_one.solve_one(x0, a, b_j, lo, hi, _qp_kkt.row_scale(a[None])[0])
-    res = jnp.maximum(jnp.max(-(A @ x + b)), 0.0)
-    reached = lam < jnp.sqrt(jnp.finfo(dt).max)  # as in `project_few`
-    res = jnp.where(jnp.isnan(res) | ~reached, jnp.inf, res)
-    return x, pick * lam, res
+    return x, pick * lam, _single_row_residual(A, b, x, lam)
+
+
+def _single_row_residual(A, b, x, lam):
+    """The KKT residual of one-row closed forms (points x (..., m), multipliers
+    lam (...)): the other rows' violation, as each is exact for its own row. A
+    row tight only at a box vertex can round to "never reached", and `_qp_one`
+    then returns the largest float as its multiplier: such a candidate is left
+    to the active-set method (residual inf)."""
+    res = jnp.maximum(jnp.max(-(x @ A.T + b), axis=-1), 0.0)
+    reached = lam < jnp.sqrt(jnp.finfo(x.dtype).max)
+    return jnp.where(jnp.isnan(res) | ~reached, jnp.inf, res)
 
 
 def project_few(x0, A, b, lo, hi):
@@ -177,13 +185,7 @@ def project_few(x0, A, b, lo, hi):
     singles = jax.vmap(_qp_one.solve_one, in_axes=(None, 0, 0, None, None, 0))(x0, A, b, lo, hi, c)
     few = jnp.concatenate([jnp.clip(x0, lo, hi)[None], singles[0]])
     few_lam = jnp.concatenate([jnp.zeros((1, k), dt), jnp.diag(singles[1])])
-    res = jnp.maximum(jnp.max(-(few @ A.T + b), axis=1), 0.0)
-    # A row tight only at a box vertex can round to "never reached", and
-    # `_qp_one` then returns the largest float as its multiplier: such a
-    # candidate is left to the active-set method.
-    reached = jnp.concatenate([jnp.ones((1,), bool),
-                               singles[1] < jnp.sqrt(jnp.finfo(dt).max)])
-    res = jnp.where(jnp.isnan(res) | ~reached, jnp.inf, res)
+    res = _single_row_residual(A, b, few, jnp.concatenate([jnp.zeros((1,), dt), singles[1]]))
     best = jnp.argmin(res)
     return few[best], few_lam[best], res[best]
 

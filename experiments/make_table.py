@@ -155,20 +155,20 @@ def target_misses(res, mode) -> list[str] | None:
     if fig["unshifted_violation"] > 0:
         misses.append(f"violations without a shift {fig['unshifted_violation']:.1%}")
     if _is_reference(res, mode):
-        pass  # the others' success is judged against its own
-    elif res["env"] in RELATIVE_SUCCESS_ENVS:
+        return misses  # the others' success is judged against robust's own
+    robust = None
+    if res["env"] in RELATIVE_SUCCESS_ENVS:
         robust = _mode_figures(res, "robust", shift)
         if robust is None:
             return None
-        for key, where in (("success", "under the shift"), ("unshifted_success", "without")):
+    for key, where in (("success", "under the shift"), ("unshifted_success", "without")):
+        if robust is None:
+            need, floor = MIN_SUCCESS, f"{MIN_SUCCESS:.0%}"
+        else:
             need = min(1.0, robust[key] + ROBUST_SUCCESS_GAP)
-            if fig[key] < need - 1e-9:
-                misses.append(f"success {where} {fig[key]:.0%} < robust's + "
-                              f"{100 * ROBUST_SUCCESS_GAP:.0f} = {need:.0%}")
-    else:
-        for key, where in (("success", "under the shift"), ("unshifted_success", "without")):
-            if fig[key] < MIN_SUCCESS:
-                misses.append(f"success {where} {fig[key]:.0%} < {MIN_SUCCESS:.0%}")
+            floor = f"robust's + {100 * ROBUST_SUCCESS_GAP:.0f} = {need:.0%}"
+        if fig[key] < need - 1e-9:  # rates are k / episodes: no value lies that close
+            misses.append(f"success {where} {fig[key]:.0%} < {floor}")
     return misses
 
 
