@@ -31,6 +31,11 @@ def comparison(env: str, seeds: int = SEEDS, force: bool = False) -> dict:
                            progress=True, jobs=JOBS)
 
 
+def every_mode() -> set[str]:
+    """The modes and deployed modes of a complete comparison."""
+    return set(compare.MODES) | set(compare.deployed_modes())
+
+
 def cached_comparison(env: str, seeds: int = SEEDS) -> dict | None:
     """The stored comparison if the current default config and seed count made it."""
     path = env_dir(env) / "comparison.json"
@@ -39,7 +44,7 @@ def cached_comparison(env: str, seeds: int = SEEDS) -> dict | None:
     cached = json.loads(path.read_text())
     stored = cached.get("config")
     if stored is not None and compare.is_current(stored, configs.get(env)) and \
-            cached["seeds"] == seeds and set(cached["modes"]) == set(compare.MODES):
+            cached["seeds"] == seeds and set(cached["modes"]) == every_mode():
         return cached
     print(f"{path} was made with another config, seed count or set of modes: recomputing")
     return None

@@ -257,23 +257,33 @@ def training_safety(train: dict) -> str:
 def headline(results) -> str:
     """The README's block: every env and shield mode under the adversarial shift,
     and how safe each mode was while it trained."""
-    lines = ["| env | shield | violation rate | success rate | training episodes violating |",
-             "|---|---|---|---|---|"]
+    lines = ["| env | shield | violation rate | success rate | success without a shift | "
+             "training episodes violating | targets |", "|---|---|---|---|---|---|---|"]
     for res in results:
         shift = headline_shift(res)
         for mode, mres in res["modes"].items():
             ev = mres["eval"].get(shift)
-            if ev is not None:
-                lines.append(f"| {res['env']} | {mode} | {_spread(ev, 'violation_rate')} | "
-                             f"{_spread(ev, 'success_rate')} | "
-                             f"{training_safety(mres.get('train', {}))} |")
+            if ev is None:
+                continue
+            unshifted = mres["eval"].get("nominal")
+            misses = None if mode == "none" else target_misses(res, mode)
+            verdict = ("–" if misses is None else "reference" if _is_reference(res, mode)
+                       else "met" if not misses else "not met")
+            lines.append(f"| {res['env']} | {mode} | {_spread(ev, 'violation_rate')} | "
+                         f"{_spread(ev, 'success_rate')} | "
+                         f"{_spread(unshifted, 'success_rate') if unshifted else '–'} | "
+                         f"{training_safety(mres.get('train', {}))} | {verdict} |")
     header = ("Under an adversarial shift (the prior's mean moved by ρ in the worst, per "
               "seed, of 16 directions, or for the refined adversary of 64 directions "
               "refined by gradient descent of the barrier through the rollout), mean ± std "
               "over seeds of the share of evaluation "
               "episodes that cross a barrier (violation rate) and that reach the goal "
-              "(success rate); the last column is the share of training episodes (all seeds, "
-              "no shift, exploration noise on) with a step below the barrier. "
+              "(success rate), and the success rate without a shift; then the share of "
+              "training episodes (all seeds, no shift, exploration noise on) with a step "
+              "below the barrier, and whether the mode meets every target of "
+              "[docs/method.md, \"Targets\"](docs/method.md#targets). `<mode>+robust`: the "
+              "policy trained as `<mode>`, deployed behind the `robust` shield (its training "
+              "record is `<mode>`'s). "
               f"{_notes(results)}. All shifts, min h and returns: "
               "[docs/results.md](docs/results.md).")
     return header + "\n\n" + "\n".join(lines) + "\n"
@@ -295,7 +305,7 @@ def full(results) -> str:
     for res in results:
         trained, evaluated = hosts(res)
         seconds = sum(m.get("train", {}).get("train_seconds", 0.0)
-                      for m in res["modes"].values())
+                      for m in res["modes"].values() if not compare.is_deployed(m))
         episodes = {ev.get("per_seed", [{}])[0].get("episodes")
                     for m in res["modes"].values() for ev in m["eval"].values()} - {None}
         runs.append(f"| {res['env']} | {res['seeds']} | {res['episodes']} | {res['rho']:g} | "

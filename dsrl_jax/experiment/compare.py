@@ -4,6 +4,13 @@ A comparison's mode (``MODES``) is one run folder and one table row: a shield
 mode of ``shield.MODES``, with ``dsrl`` split by the omega objective it learns
 by (``dsrl`` is the paper's ``return``; ``dsrl-slack`` and ``dsrl-critic``
 the others of ``configs.OMEGA_OBJECTIVES``).
+
+A deployed mode (``deployed_modes``, ``<mode>+robust``) is one more row without a
+run folder of its own: a trained mode's actors evaluated behind the robust
+shield (``LoadedPolicy.with_shield``). The shield a policy trains behind and the
+one it is deployed behind need not be the same: for a disturbance that adds to
+the dynamics, the robust shield is the exact per-state worst case over the
+ball, while the learned omega of ``dsrl`` shapes what the policy learns.
 """
 
 from __future__ import annotations
@@ -37,6 +44,22 @@ def _modes() -> dict[str, dict]:
 
 
 MODES = _modes()
+
+# The shield a deployed mode puts a trained policy behind.
+DEPLOY_SHIELD = "robust"
+
+
+def deployed_modes(modes=tuple(MODES)) -> dict[str, str]:
+    """``<mode>+robust`` -> ``mode`` for every trained mode of ``modes`` that a
+    comparison also evaluates behind the robust shield: the shielded ones other
+    than robust itself."""
+    return {f"{mode}+{DEPLOY_SHIELD}": mode for mode in modes
+            if MODES[mode]["shield"] not in ("none", DEPLOY_SHIELD)}
+
+
+def is_deployed(entry: dict) -> bool:
+    """Whether a comparison's mode entry is a deployed mode (it trained nothing)."""
+    return "deployed" in entry
 
 
 class PendingRun(NamedTuple):
@@ -128,7 +151,9 @@ def compare(config: Config, out_dir, seeds: int = 5, modes=tuple(MODES),
             episodes_eval: int = 32, force: bool = False, progress: bool = True, log=print,
             jobs: int = 1) -> dict:
     """One run folder per mode (keys of ``MODES``) in ``out_dir``; writes
-    comparison.json and .md.
+    comparison.json and .md, with a row for every mode and deployed mode
+    (``deployed_modes``). A deployed mode's ``train`` is its trained mode's
+    summary, and its ``deployed`` names that mode and the shield.
 
     A mode whose folder already holds a finished run (summary.json) of the
     same config is not retrained unless ``force``, so an interrupted comparison
@@ -145,14 +170,24 @@ def compare(config: Config, out_dir, seeds: int = 5, modes=tuple(MODES),
                "rho": config.env_config.shift_size, "config": same_form(config),
                "machine": describe(), "modes": {}}
     train_all(pending_trainings(config, out_dir, seeds, modes, force, log), jobs, progress, log)
+    summaries, policies = {}, {}
     for mode in modes:
         run_dir = out_dir / mode
-        summary = json.loads((run_dir / "summary.json").read_text())
-        evals, policy = {}, load_policy(run_dir)
+        summaries[mode] = json.loads((run_dir / "summary.json").read_text())
+        evals, policies[mode] = {}, load_policy(run_dir)
         for shift in evaluate.SHIFTS:
             log(f"[{mode}] evaluating under {shift} shift")
-            evals[shift] = evaluate.evaluate_run(run_dir, shift, episodes_eval, policy)
-        results["modes"][mode] = {"train": summary, "eval": evals}
+            evals[shift] = evaluate.evaluate_run(run_dir, shift, episodes_eval, policies[mode])
+        results["modes"][mode] = {"train": summaries[mode], "eval": evals}
+    for name, trained in deployed_modes(modes).items():
+        evals = {}
+        for shift in evaluate.SHIFTS:
+            log(f"[{name}] evaluating {trained}'s policy behind the {DEPLOY_SHIELD} shield "
+                f"under {shift} shift")
+            evals[shift] = evaluate.evaluate_run(out_dir / trained, shift, episodes_eval,
+                                                 policies[trained], shield=DEPLOY_SHIELD)
+        results["modes"][name] = {"train": summaries[trained], "eval": evals,
+                                  "deployed": {"trained_as": trained, "shield": DEPLOY_SHIELD}}
     (out_dir / "comparison.json").write_text(json.dumps(results, indent=2))
     (out_dir / "comparison.md").write_text(markdown_table(results))
     return results
