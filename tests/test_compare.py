@@ -73,6 +73,13 @@ def test_a_deployed_mode_is_its_trained_policy_evaluated_behind_robust(tmp_path,
     assert entry["eval"]["nominal"]["per_seed"] == behind["per_seed"]
     assert entry["eval"]["nominal"]["shield"] == "robust"
     assert (tmp_path / "nominal" / "eval-nominal-robust-shield.json").exists()
+    # The goal-miss diagnosis replays the evaluation's own unshifted episodes.
+    from experiments import diagnose_goal_miss
+
+    seed0 = diagnose_goal_miss.seed_misses(load_policy(tmp_path / "nominal").with_shield(
+        "robust"), 0, 2)
+    assert seed0["success_rate"] == behind["per_seed"][0]["success_rate"]
+    assert seed0["misses"] == round(2 * (1 - seed0["success_rate"]))
     stored = json.loads((tmp_path / "comparison.json").read_text())
     assert stored["modes"].keys() == res["modes"].keys()
     for mode in stored["modes"].values():  # ten minutes of training, read from both rows
