@@ -190,6 +190,12 @@ def _summary(m) -> dict:
             "mean_return": float(np.mean(m["return"])), "episodes": int(np.size(m["return"]))}
 
 
+def eval_key() -> jax.Array:
+    """The evaluation's default key: every policy, mode and diagnosis that
+    replays "the evaluation's episodes" draws them from it."""
+    return jax.random.PRNGKey(1234)
+
+
 def evaluate(policy, shift: str, episodes: int = 32, key=None, directions: int = 16,
              size: float | None = None) -> dict:
     """Evaluate every seed of a ``LoadedPolicy`` under one shift protocol.
@@ -198,7 +204,7 @@ def evaluate(policy, shift: str, episodes: int = 32, key=None, directions: int =
         policy: from ``dsrl_jax.load_policy``.
         shift: one of ``SHIFTS``.
         episodes: episodes per seed (per direction for adversarial/beyond).
-        key: PRNG key (default ``PRNGKey(1234)``: the same draws for every
+        key: PRNG key (default ``eval_key()``: the same draws for every
             policy, so modes are compared on identical episodes).
         directions: number of candidate directions (>= 16 by protocol).
         size: override the shift size (e.g. a sweep from 0 to 2 rho).
@@ -211,7 +217,7 @@ def evaluate(policy, shift: str, episodes: int = 32, key=None, directions: int =
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     env = policy.env
-    key = jax.random.PRNGKey(1234) if key is None else key
+    key = eval_key() if key is None else key
     rho = env.config.shift_size
     if size is None:
         size = {"nominal": 0.0, "adversarial": rho, "random": rho, "beyond": 2 * rho,

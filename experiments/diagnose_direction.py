@@ -34,7 +34,7 @@ def diagnose(env: str) -> dict:
     center = jnp.asarray(policy.env.disturbance_mean, jnp.float32)
     rho = policy.env.config.shift_size
     # The evaluation's default key, so these are the evaluation's episodes.
-    keys = jax.random.split(jax.random.PRNGKey(1234), EPISODES)
+    keys = jax.random.split(ev.eval_key(), EPISODES)
     episode_fn = ev._episode_fn(policy)
     rows = []
     for entry in worst["per_seed"]:

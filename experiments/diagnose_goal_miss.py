@@ -34,7 +34,7 @@ def _goal_metrics(env, policy_fn, omega_hat, params, x0, w):
 
 def seed_misses(policy, seed: int, episodes: int) -> dict:
     """One seed's unshifted evaluation episodes: success and how far the misses end."""
-    keys = jax.random.split(jax.random.PRNGKey(1234), episodes)  # evaluate's default key
+    keys = jax.random.split(evaluate.eval_key(), episodes)
     shifts = jnp.zeros((episodes, policy.env.state_size))
     fn = evaluate._episode_fn(policy, _goal_metrics)
     m = {k: np.asarray(v) for k, v in jax.device_get(

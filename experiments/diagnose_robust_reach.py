@@ -111,7 +111,7 @@ def episodes(policy, feed_forward, shift):
     """Violation, success, lowest h, the closest approach to the goal and the
     share of steps whose QP was infeasible over the evaluation's episodes,
     under the constant ``shift``."""
-    keys = jax.random.split(jax.random.PRNGKey(1234), EPISODES)  # the evaluation's episodes
+    keys = jax.random.split(ev.eval_key(), EPISODES)  # the evaluation's episodes
     fn = ev._episode_fn(policy, _reach_metrics)
     m = jax.device_get(fn({"feed_forward": feed_forward}, policy.omega[0],
                           jnp.tile(shift, (EPISODES, 1)), keys))

@@ -59,7 +59,7 @@ def settle_replay(env, policy_fn, omega_hat, params, x0, w) -> dict:
 
 
 def diagnose(env: str, modes=("nominal", "dsrl", "robust")) -> dict:
-    keys = jax.random.split(jax.random.PRNGKey(1234), EPISODES)  # the evaluation's episodes
+    keys = jax.random.split(ev.eval_key(), EPISODES)  # the evaluation's episodes
     out = {"env": env, "episodes": EPISODES, "horizons": HORIZONS, "modes": {}}
     out["machine"] = describe()
     for mode in modes:

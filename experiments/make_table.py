@@ -129,11 +129,13 @@ def _mode_figures(res, mode, shift) -> dict | None:
     shifted, unshifted = evals.get(shift), evals.get("nominal")
     if shifted is None or unshifted is None or "per_seed" not in shifted:
         return None
+    # Success to two decimals, as every other table prints it, so one value reads
+    # the same everywhere (0.475 is 0.47 here and there, not 48% in one of them).
     return {"violation": shifted["across_seeds"]["violation_rate"]["mean"],
             "worst_seed": max(s["violation_rate"] for s in shifted["per_seed"]),
             "unshifted_violation": unshifted["across_seeds"]["violation_rate"]["mean"],
-            "success": shifted["across_seeds"]["success_rate"]["mean"],
-            "unshifted_success": unshifted["across_seeds"]["success_rate"]["mean"]}
+            "success": round(shifted["across_seeds"]["success_rate"]["mean"], 2),
+            "unshifted_success": round(unshifted["across_seeds"]["success_rate"]["mean"], 2)}
 
 
 def _is_reference(res, mode) -> bool:

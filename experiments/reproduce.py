@@ -65,7 +65,11 @@ def main(argv=None) -> int:
     p.add_argument("--force", action="store_true", help="retrain even if results exist")
     args = p.parse_args(argv)
     envs = tuple(args.envs.split(","))
-    trained = [e for e in envs if args.force or cached_comparison(e) is None]
+    # An env whose runs are current but whose comparison is not (one that lacks a
+    # deployed mode, say) is evaluated again, not retrained.
+    trained = [e for e in envs if args.force or (cached_comparison(e) is None and
+               compare.pending_trainings(configs.get(e), env_dir(e), seeds=SEEDS,
+                                         log=lambda _: None))]
     steps = [("train all modes", lambda: train_everything(trained, args.force))]
     steps += [(f"compare {e}", lambda e=e: comparison(e, force=False)) for e in envs]
     steps += [(f"trajectories {e}", lambda e=e: fig_trajectories.main(e))

@@ -337,3 +337,18 @@ def test_targets_judge_success_against_robust_where_the_force_is_near_the_author
     # Without a refined or adversarial evaluation there is nothing to judge.
     assert make_table.target_misses({"env": "dubins1", "modes": {"dsrl": {"eval": {}}}},
                                     "dsrl") is None
+
+
+def test_the_headline_shows_success_without_a_shift_and_each_modes_verdict():
+    """robust: safe, 90% under the shift and 100% without: meets every target;
+    dsrl: a seed at 6.25% > 5% misses them; none is not judged."""
+    res = _full_comparison()
+    res["modes"]["none"] = json.loads(json.dumps(res["modes"]["nominal"]))
+    for mode in res["modes"].values():
+        mode["train"].update(episodes=150, seeds=2)
+    rows = {line.split(" | ")[1]: line for line in
+            make_table.headline([res]).splitlines() if line.startswith("| dubins1 |")}
+    assert rows["robust"] == ("| dubins1 | robust | 0.00 ± 0.10 | 0.90 ± 0.05 | 1.00 ± 0.05 | "
+                              "1.0% | met |")
+    assert rows["dsrl"].endswith("| 1.00 ± 0.05 | 1.0% | not met |")
+    assert rows["none"].endswith("| – |")
