@@ -3,9 +3,9 @@
 Start-up: ``train --env quad`` with the default shield (dsrl), config and seed count
 of ``make train``, for one compiled chunk, twice in fresh processes that share one
 empty persistent compilation cache folder: the first run traces and compiles, the
-second traces and loads the compiled chunk from the cache. Reported: the chunk's
-``compile_seconds`` (trace + compile or load, from summary.json) and each process's
-wall time.
+second loads the stored chunk (``experiment.chunk_store``) without tracing. Reported:
+the chunk's ``compile_seconds`` (trace and compile, or load, from summary.json) and
+each process's wall time.
 
 Overhead of the command line: ``train --env dubins1`` at 32 seeds with the reference
 2x64 networks for three chunks, the compiled chunks' own rate (trained steps over the
@@ -53,8 +53,9 @@ def startup(work: Path, env: str = "quad") -> dict:
     cache = str(work / "cache")
     cold, cold_wall = _train(args, work / "cold", cache)
     warm, warm_wall = _train(args, work / "warm", cache)
-    if warm["return"] != cold["return"]:
-        raise RuntimeError("the cached run's numbers differ from the first run's")
+    if warm["return"] != cold["return"] or warm.get("chunks_loaded") != 1:
+        raise RuntimeError("the second run did not load the first run's chunk, or its "
+                           "numbers differ")
     return {"env": env, "episodes": chunk, "seeds": MAKE_TRAIN_SEEDS,
             "cold_compile_s": cold["compile_seconds"], "cold_wall_s": cold_wall,
             "warm_compile_s": warm["compile_seconds"], "warm_wall_s": warm_wall}
@@ -88,9 +89,9 @@ def main(argv=None):
         f"`make train ENV={s['env']}` (dsrl, its default config, {s['seeds']} seeds) for one "
         f"chunk of {s['episodes']} episodes, twice, each a fresh process, both with one "
         "persistent compilation cache folder that is empty before the first. Compile: the "
-        "chunk's trace and compile (first run) or trace and load from the cache (second), "
-        "from summary.json; wall: the whole process, imports, evaluation and records "
-        "included.",
+        "chunk's trace and compile (first run) or the load of the stored chunk "
+        "(`experiment.chunk_store`, second run), from summary.json; wall: the whole "
+        "process, imports, evaluation and records included.",
         "",
         "| run | compile (s) | wall (s) |",
         "|---|---:|---:|",

@@ -263,8 +263,8 @@ def test_a_chunk_larger_than_memory_is_refused_before_it_runs(tmp_path, capsys, 
 @pytest.mark.slow  # two fresh interpreters outside the test cache
 def test_a_second_cli_run_loads_its_compiled_chunk_from_the_cache(tmp_path):
     """The command line's persistent compilation cache ($DSRL_JAX_CACHE): the
-    first run fills it, the second loads the same executables and so gives
-    the same numbers."""
+    first run fills it, the second loads the same executable from its chunk
+    store without tracing, and so gives the same numbers."""
     cache = tmp_path / "xla"
     env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
     env[xla_cache.ENV_VAR] = str(cache)
@@ -276,6 +276,8 @@ def test_a_second_cli_run_loads_its_compiled_chunk_from_the_cache(tmp_path):
         assert any(cache.iterdir())
         rows.append([[r[c] for c in runner.METRIC_COLUMNS if c != "steps_per_s"]
                      for r in runner.read_metrics(tmp_path / name)])
+        loaded = json.loads((tmp_path / name / "summary.json").read_text())["chunks_loaded"]
+        assert loaded == (name == "second")  # the chunk_store's executable, not a new trace
     assert rows[0] == rows[1]
 
 

@@ -15,7 +15,15 @@ import traceback
 from pathlib import Path
 
 from dsrl_jax import configs, envs, evaluate, hyper
-from dsrl_jax.experiment import compare, grid, interrupts, processes, runner, xla_cache
+from dsrl_jax.experiment import (
+    chunk_store,
+    compare,
+    grid,
+    interrupts,
+    processes,
+    runner,
+    xla_cache,
+)
 from dsrl_jax.policy import PolicyFileError
 from dsrl_jax.shield import MODES
 
@@ -328,6 +336,7 @@ def main(argv=None) -> int:
     if argv is None:  # run as a program: SIGTERM stops it like Ctrl-C (exit 143)
         interrupts.interrupt_on_sigterm()
         xla_cache.enable()
+        chunk_store.enable()  # after the XLA cache, whose folder it shares
     try:
         if getattr(args, "seeds", None) is not None and args.seeds < 1:
             raise UsageError(f"--seeds must be >= 1, got {args.seeds}")

@@ -25,7 +25,7 @@ from tqdm.auto import tqdm
 
 from dsrl_jax import train
 from dsrl_jax.configs import Config
-from dsrl_jax.experiment import interrupts, plots, processes, records
+from dsrl_jax.experiment import chunk_store, interrupts, plots, processes, records
 from dsrl_jax.experiment.machine import describe
 from dsrl_jax.experiment.records import METRIC_COLUMNS, read_metrics  # noqa: F401 (API)
 from dsrl_jax.policy import save_policy
@@ -458,13 +458,23 @@ def _run(config, run_dir, seeds, base_seed, resume, progress, log, aside, progre
     state = _shard_over_seeds(state, runs)
     first_done = done
 
-    compiled, compile_seconds = {}, 0.0
+    compiled, compile_seconds, loaded_chunks = {}, 0.0, 0
+    config_json = config.to_json()
 
     def executable(length: int):
-        nonlocal compile_seconds
+        nonlocal compile_seconds, loaded_chunks
         if length not in compiled:
             t = time.perf_counter()
-            compiled[length] = chunk_fn.lower(state, np.int32(0), length).compile()
+            # A chunk stored by an earlier run of this program needs no trace (chunk_store).
+            name = (chunk_store.key(config_json, state, length)
+                    if chunk_store.covers(fns.env) else None)
+            compiled[length] = None if name is None else chunk_store.load(name)
+            if compiled[length] is None:
+                compiled[length] = chunk_fn.lower(state, np.int32(0), length).compile()
+                if name is not None:
+                    chunk_store.store(name, compiled[length])
+            else:
+                loaded_chunks += 1
             compile_seconds += time.perf_counter() - t
             problem = _memory_problem(compiled[length], config)
             if not processes.every(problem is None):  # each process has its own memory
@@ -530,6 +540,7 @@ def _run(config, run_dir, seeds, base_seed, resume, progress, log, aside, progre
     try:
         loop_seconds = time.perf_counter() - loop_start - (compile_seconds - loop_compile)
         summary = summarise(run_dir, config, runs, compile_seconds, elapsed)
+        summary["chunks_loaded"] = loaded_chunks  # of the compiled chunk lengths, from the store
         if loop_seconds > 0 and done > first_done:
             # What the user gets: this call's trained steps over its loop's wall
             # time (compiles excluded, checkpoints and records included).
