@@ -24,7 +24,7 @@ from typing import NamedTuple
 
 from dsrl_jax import evaluate, shield
 from dsrl_jax.configs import OMEGA_OBJECTIVES, Config
-from dsrl_jax.experiment import interrupts, runner
+from dsrl_jax.experiment import chunk_store, interrupts, runner
 from dsrl_jax.experiment.machine import describe
 from dsrl_jax.policy import load_policy
 
@@ -113,6 +113,15 @@ def pending_trainings(config: Config, out_dir, seeds: int = 5, modes=tuple(MODES
     return pending
 
 
+def _start_worker(parent: int, store_chunks: bool) -> None:
+    """A training worker: it stops with its parent, and stores its compiled
+    chunks when the parent does (the XLA cache's folder reaches it through the
+    environment)."""
+    interrupts.stop_with_parent(parent)
+    if store_chunks:
+        chunk_store.enable()
+
+
 def train_all(pending: list[PendingRun], jobs: int = 1, progress: bool = True,
               log=print, train_fn=_train_mode) -> None:
     """Run ``pending_trainings`` output, ``jobs`` at a time in spawned processes.
@@ -130,9 +139,8 @@ def train_all(pending: list[PendingRun], jobs: int = 1, progress: bool = True,
         return
     # spawn, not fork: a forked JAX runtime can deadlock.
     ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx,
-                             initializer=interrupts.stop_with_parent,
-                             initargs=(os.getpid(),)) as pool:
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_start_worker,
+                             initargs=(os.getpid(), chunk_store.is_enabled())) as pool:
         try:
             futures = [pool.submit(interrupts.run_task, train_fn, run, False)
                        for run in pending]
