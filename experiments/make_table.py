@@ -501,6 +501,24 @@ def robust_reach(diag: dict) -> str:
     return "\n".join(out) + "\n"
 
 
+def goal_miss_markers(env: str) -> tuple[str, str]:
+    return f"<!-- goal_miss_{env}:start -->", f"<!-- goal_miss_{env}:end -->"
+
+
+def goal_miss(diag: dict, res: dict) -> str:
+    """``experiments.diagnose_goal_miss``'s table, if it replayed these runs: its
+    success per seed is the comparison's without a shift for every row it has."""
+    for mode, seeds in diag["modes"].items():
+        ev = res["modes"].get(mode, {}).get("eval", {}).get("nominal", {})
+        if [s["success_rate"] for s in seeds] != [s["success_rate"]
+                                                   for s in ev.get("per_seed", [])]:
+            return (f"`docs/results/diagnose_goal_miss_{res['env']}.json` replayed other runs "
+                    f"than this comparison's: rerun `python -m experiments.diagnose_goal_miss "
+                    f"--env {res['env']}`.\n")
+    return (diag["markdown"].rstrip("\n") + f"\n\n(`python -m experiments.diagnose_goal_miss "
+            f"--env {res['env']}`)\n")
+
+
 def robust_variants_markers(env: str) -> tuple[str, str]:
     return f"<!-- robust_variants_{env}:start -->", f"<!-- robust_variants_{env}:end -->"
 
@@ -582,6 +600,10 @@ def doc_blocks(results) -> dict[tuple[str, str], str]:
         variants = robust_variants(env, by_env.get(env))
         if variants is not None:
             blocks[robust_variants_markers(env)] = variants
+    for res in results:
+        miss = COMMITTED / f"diagnose_goal_miss_{res['env']}.json"
+        if miss.exists():
+            blocks[goal_miss_markers(res["env"])] = goal_miss(json.loads(miss.read_text()), res)
     for env in ENVS:  # a hand-made controller: no trained run it could be stale against
         reach = COMMITTED / f"diagnose_robust_reach_{env}.json"
         if reach.exists():

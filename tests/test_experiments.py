@@ -352,3 +352,13 @@ def test_the_headline_shows_success_without_a_shift_and_each_modes_verdict():
                               "1.0% | met |")
     assert rows["dsrl"].endswith("| 1.00 ± 0.05 | 1.0% | not met |")
     assert rows["none"].endswith("| – |")
+
+
+def test_the_goal_miss_block_is_shown_only_for_the_runs_it_replayed():
+    res = _full_comparison()
+    seeds = [{"seed": 0, "success_rate": 1.0, "misses": 0},
+             {"seed": 1, "success_rate": 1.0, "misses": 0}]
+    diag = {"env": "dubins1", "modes": {"dsrl": seeds}, "markdown": "| the table |\n"}
+    assert make_table.goal_miss(diag, res).startswith("| the table |")
+    diag["modes"]["dsrl"][1] = {"seed": 1, "success_rate": 0.5, "misses": 16}
+    assert "replayed other runs" in make_table.goal_miss(diag, res)
