@@ -123,13 +123,13 @@ def _ldl_solver(Gs: jax.Array, rows: jax.Array, cutoff):
     """
     k = Gs.shape[0]
     L = [[None] * k for _ in range(k)]
-    d, ok = [], []
+    d, inv_d = [], []  # the kept pivots and their inverses (0 for a dropped pivot)
     for j in range(k):
         dj = Gs[j, j] - sum(L[j][p] * L[j][p] * d[p] for p in range(j))
         okj = rows[j] & (dj > cutoff)
         inv = jnp.where(okj, 1.0 / jnp.where(okj, dj, 1.0), 0.0)
         d.append(jnp.where(okj, dj, 0.0))
-        ok.append(inv)
+        inv_d.append(inv)
         for i in range(j + 1, k):
             L[i][j] = (Gs[i, j] - sum(L[i][p] * L[j][p] * d[p] for p in range(j))) * inv
 
@@ -137,7 +137,7 @@ def _ldl_solver(Gs: jax.Array, rows: jax.Array, cutoff):
         z = []
         for j in range(k):
             z.append(r[j] - sum(L[j][p] * z[p] for p in range(j)))
-        w = [z[j] * ok[j] for j in range(k)]
+        w = [z[j] * inv_d[j] for j in range(k)]
         x = [None] * k
         for j in reversed(range(k)):
             x[j] = w[j] - sum(L[i][j] * x[i] for i in range(j + 1, k))

@@ -21,6 +21,7 @@ import sys
 import jax.numpy as jnp
 
 from dsrl_jax import evaluate
+from dsrl_jax.experiment import compare
 from dsrl_jax.policy import LoadedPolicy, load_policy
 from experiments.common import ENVS, env_dir, write_result
 
@@ -52,9 +53,10 @@ def pairs(runs: dict[str, LoadedPolicy]) -> list[tuple[str, str, LoadedPolicy]]:
 
 def swap(env: str, shift: str, episodes: int, log=print) -> dict:
     folder = env_dir(env)
+    # The comparison's modes only (not, e.g., the trajectory figure's early dsrl run).
     runs = {d.name: load_policy(d) for d in sorted(folder.iterdir())
-            if (d / "policy.msgpack").exists() and (d.name.startswith("dsrl")
-                                                     or d.name == "nominal")}
+            if (d / "policy.msgpack").exists() and d.name in compare.MODES
+            and (d.name.startswith("dsrl") or d.name == "nominal")}
     if not any(m.startswith("dsrl") for m in runs):
         raise FileNotFoundError(f"no dsrl run folder in {folder} (run make compare ENV={env})")
     rows = []
