@@ -17,6 +17,7 @@ from dsrl_jax.experiment.machine import describe
 from experiments import (
     fig_learning_curves,
     fig_omega_path,
+    fig_targets,
     fig_trajectories,
     fig_violation_vs_shift,
     make_table,
@@ -79,6 +80,7 @@ def main(argv=None) -> int:
     steps += [(f"violation vs shift {e}", lambda e=e: fig_violation_vs_shift.main(e))
               for e in envs]
     steps += [("omega path", lambda: fig_omega_path.main(envs[0]))]
+    steps += [("targets figure", fig_targets.main)]
     started, t0, timings = time.time(), time.perf_counter(), {}
     for i, (name, fn) in enumerate(steps, 1):
         print(f"[{i}/{len(steps)}] {name} (elapsed {time.perf_counter() - t0:.0f} s)",

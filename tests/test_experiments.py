@@ -362,3 +362,21 @@ def test_the_goal_miss_block_is_shown_only_for_the_runs_it_replayed():
     assert make_table.goal_miss(diag, res).startswith("| the table |")
     diag["modes"]["dsrl"][1] = {"seed": 1, "success_rate": 0.5, "misses": 16}
     assert "replayed other runs" in make_table.goal_miss(diag, res)
+
+
+def test_the_targets_figure_plots_each_shielded_mode_against_its_envs_corner(tmp_path):
+    from dsrl_jax.experiment.plots import targets_figure
+    from experiments import fig_targets
+
+    res = _full_comparison()
+    res["modes"]["dsrl+robust"] = {**json.loads(json.dumps(res["modes"]["robust"])),
+                                   "deployed": {"trained_as": "dsrl", "shield": "robust"}}
+    panel = fig_targets.panel(res)
+    assert panel["success_floor"] == make_table.MIN_SUCCESS  # dubins1: the absolute floor
+    got = {p["mode"]: (p["success"], p["violation"], p["deployed"]) for p in panel["points"]}
+    assert got == {"nominal": (0.9, 0.5, False), "dsrl": (0.9, 0.0625, False),
+                   "robust": (0.9, 0.0, False), "dsrl+robust": (0.9, 0.0, True)}
+    relative = fig_targets.panel({**res, "env": "dubins2"})
+    assert relative["success_floor"] == 1.0  # robust's 0.9 + 0.3, capped at 1
+    out = targets_figure([panel, relative], tmp_path / "t.png")
+    assert out.stat().st_size > 0

@@ -256,3 +256,43 @@ def sweep_figure(result: dict, out) -> Path:
     fig.savefig(out)
     plt.close(fig)
     return Path(out)
+
+
+def targets_figure(panels: list[dict], out) -> Path:
+    """Violations against success per shield mode, one panel per env, with the
+    targets' corner shaded. ``panels``: dicts with ``env``, ``adversary``, the
+    ``success_floor`` and ``violation_ceiling`` of the targets, and ``points``
+    (``mode``, ``success``, ``violation``, ``deployed``). The violation axis is
+    linear below the ceiling and logarithmic above it, so the corner is visible;
+    points that coincide are spread sideways by a marker's width."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, len(panels), figsize=(3.0 * len(panels) + 1.8, 3.6), dpi=120,
+                             squeeze=False)
+    modes = list(dict.fromkeys(p["mode"] for panel in panels for p in panel["points"]))
+    for ax, panel in zip(axes[0], panels, strict=True):
+        floor, ceiling = panel["success_floor"], panel["violation_ceiling"]
+        ax.fill_between([floor, 1.04], -0.005, ceiling, color="C2", alpha=0.2, lw=0,
+                        label="meets the targets here")
+        seen: dict = {}
+        for p in panel["points"]:
+            spot = (round(p["success"], 2), round(p["violation"], 3))
+            shift = 0.015 * seen.get(spot, 0)
+            seen[spot] = seen.get(spot, 0) + 1
+            ax.plot(p["success"] + shift, p["violation"], "^" if p["deployed"] else "o",
+                    color=f"C{modes.index(p['mode']) % 10}", ms=6, ls="none",
+                    label=p["mode"])
+        ax.set_yscale("symlog", linthresh=ceiling, linscale=0.6)
+        ax.set_xlim(-0.02, 1.06)
+        ax.set_ylim(-0.005, 1.05)
+        ax.set_xlabel("success rate under the shift")
+        ax.set_title(f"{panel['env']} ({panel['adversary']})", fontsize=8)
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("violation rate, pooled over seeds")
+    widest = max(axes[0], key=lambda ax: len(ax.get_legend_handles_labels()[1]))
+    fig.legend(*widest.get_legend_handles_labels(), fontsize=7, loc="center right")
+    fig.suptitle("Per shield mode: ▲ trained as <mode>, deployed behind robust; ● trained "
+                 "and deployed behind one shield", fontsize=8)
+    fig.tight_layout(rect=(0, 0, 0.86, 1))
+    fig.savefig(out)
+    plt.close(fig)
+    return Path(out)
