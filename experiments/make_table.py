@@ -43,7 +43,7 @@ RESULTS_DOC = Path("docs/results.md")
 
 SHIELDED = ("nominal", "dsrl", "robust")
 # The paper's claim as checked here (docs/method.md, "Evaluation under distribution
-# shift"): under the adversarial shift dsrl violates in at most 2% of episodes
+# shift"): under the headline adversary dsrl violates in at most 2% of episodes
 # with at least 90% success, the nominal shield violates in at least 30 points
 # more, and robust is at least as safe as dsrl.
 DSRL_MAX_VIOLATION, DSRL_MIN_SUCCESS, NOMINAL_MIN_GAP = 0.02, 0.9, 0.3
@@ -58,7 +58,7 @@ def seeds_markers(env: str) -> tuple[str, str]:
 
 def _rate(res, mode, shift, name="violation_rate") -> float | None:
     """A mean over seeds, rounded to the two decimals the table shows (so the
-    targets are judged on the printed numbers)."""
+    paper's claim is judged on the printed numbers)."""
     try:
         return round(res["modes"][mode]["eval"][shift]["across_seeds"][name]["mean"], 2)
     except KeyError:
