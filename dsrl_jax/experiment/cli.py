@@ -281,7 +281,8 @@ def parser() -> argparse.ArgumentParser:
                    help=f"evaluate the run's policy behind another shield: one of "
                         f"{', '.join(MODES)} (default: the run's own)")
     e.set_defaults(func=_evaluate)
-    c = sub.add_parser("compare", help="train every shield mode and evaluate under all shifts")
+    c = sub.add_parser("compare", help="train every shield mode and evaluate under all shifts, "
+                                        "each shielded policy also behind robust (<mode>+robust)")
     c.add_argument("--env", default="dubins1",
                    help=f"one of {', '.join(envs.names())} (default dubins1)")
     c.add_argument("--seeds", type=int, default=5, help="seeds per shield mode (default 5)")
