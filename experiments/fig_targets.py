@@ -16,23 +16,23 @@ from experiments.common import RESULTS, write_json
 
 
 def panel(res: dict) -> dict | None:
-    """One env's points and its targets' corner (None without a headline adversary)."""
+    """One env's points and its targets' corner (None without a headline adversary or,
+    on an env judged relative to robust, without robust's figures)."""
     shift = make_table.headline_shift(res)
     if shift is None:
         return None
-    floor = make_table.MIN_SUCCESS
-    if res["env"] in make_table.RELATIVE_SUCCESS_ENVS:
-        robust = make_table._mode_figures(res, "robust", shift)
-        floor = min(1.0, robust["success"] + make_table.ROBUST_SUCCESS_GAP)
+    floor = make_table.success_floor(res, "success", shift)
+    if floor is None:
+        return None
     points = []
     for mode, entry in res["modes"].items():
-        fig = None if mode == "none" else make_table._mode_figures(res, mode, shift)
+        fig = None if mode == "none" else make_table.mode_figures(res, mode, shift)
         if fig is not None:
             points.append({"mode": mode, "success": fig["success"],
                            "violation": fig["violation"],
                            "deployed": compare.is_deployed(entry)})
     return {"env": res["env"], "adversary": make_table.ADVERSARY[shift],
-            "success_floor": floor, "violation_ceiling": make_table.POOLED_MAX_VIOLATION,
+            "success_floor": floor[0], "violation_ceiling": make_table.POOLED_MAX_VIOLATION,
             "points": points}
 
 

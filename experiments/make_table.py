@@ -121,7 +121,7 @@ MIN_SUCCESS, ROBUST_SUCCESS_GAP = 0.9, 0.3
 RELATIVE_SUCCESS_ENVS = ("dubins2", "quad2")
 
 
-def _mode_figures(res, mode, shift) -> dict | None:
+def mode_figures(res, mode, shift) -> dict | None:
     """What the targets read of one mode: violations pooled over seeds (equal
     episodes per seed, so the mean over seeds) and of the worst seed under ``shift``,
     violations without a shift, and success under both."""
@@ -146,7 +146,7 @@ def target_misses(res, mode) -> list[str] | None:
     """The targets ``mode`` misses on one comparison (empty: it meets them all;
     None: the comparison lacks what they need)."""
     shift = headline_shift(res)
-    fig = _mode_figures(res, mode, shift) if shift else None
+    fig = mode_figures(res, mode, shift) if shift else None
     if fig is None:
         return None
     misses = []
@@ -158,20 +158,28 @@ def target_misses(res, mode) -> list[str] | None:
         misses.append(f"violations without a shift {fig['unshifted_violation']:.1%}")
     if _is_reference(res, mode):
         return misses  # the others' success is judged against robust's own
-    robust = None
-    if res["env"] in RELATIVE_SUCCESS_ENVS:
-        robust = _mode_figures(res, "robust", shift)
-        if robust is None:
-            return None
     for key, where in (("success", "under the shift"), ("unshifted_success", "without")):
-        if robust is None:
-            need, floor = MIN_SUCCESS, f"{MIN_SUCCESS:.0%}"
-        else:
-            need = min(1.0, robust[key] + ROBUST_SUCCESS_GAP)
-            floor = f"robust's + {100 * ROBUST_SUCCESS_GAP:.0f} = {need:.0%}"
+        floor = success_floor(res, key, shift)
+        if floor is None:
+            return None
+        need, text = floor
         if fig[key] < need - 1e-9:  # rates are k / episodes: no value lies that close
-            misses.append(f"success {where} {fig[key]:.0%} < {floor}")
+            misses.append(f"success {where} {fig[key]:.0%} < {text}")
     return misses
+
+
+def success_floor(res, key: str, shift: str) -> tuple[float, str] | None:
+    """The success a mode needs (``key``: "success" under ``shift`` or
+    "unshifted_success"), and how the targets table writes it: MIN_SUCCESS, or on
+    RELATIVE_SUCCESS_ENVS robust's own + ROBUST_SUCCESS_GAP, capped at 1 (None
+    when robust's figures are missing)."""
+    if res["env"] not in RELATIVE_SUCCESS_ENVS:
+        return MIN_SUCCESS, f"{MIN_SUCCESS:.0%}"
+    robust = mode_figures(res, "robust", shift)
+    if robust is None:
+        return None
+    need = min(1.0, robust[key] + ROBUST_SUCCESS_GAP)
+    return need, f"robust's + {100 * ROBUST_SUCCESS_GAP:.0f} = {need:.0%}"
 
 
 def targets(results) -> str:
@@ -190,7 +198,7 @@ def targets(results) -> str:
             misses = target_misses(res, mode)
             if misses is None:
                 continue
-            fig = _mode_figures(res, mode, shift)
+            fig = mode_figures(res, mode, shift)
             lines.append(
                 f"| {res['env']} | {mode} | {ADVERSARY[shift]} | {fig['violation']:.1%} / "
                 f"{fig['worst_seed']:.1%} | {fig['unshifted_violation']:.1%} | "
