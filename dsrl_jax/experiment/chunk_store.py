@@ -112,6 +112,21 @@ def key(config_json: str, state, length: int) -> str:
     return hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()[:32]
 
 
+def compiled_chunk(config_json: str, env, state, length: int, build):
+    """``(executable, loaded)``: the stored chunk of this program where there is one,
+    else ``build()`` (trace and compile), stored for the next run. The key is
+    computed only where storing is on for ``env``."""
+    name = (key(config_json, state, length)
+            if covers(env) and folder() is not None else None)
+    stored = None if name is None else load(name)
+    if stored is not None:
+        return stored, True
+    compiled = build()
+    if name is not None:
+        store(name, compiled)
+    return compiled, False
+
+
 def load(name: str):
     """The stored executable ``name``, or None (absent, unreadable, or from
     another runtime that cannot load it)."""

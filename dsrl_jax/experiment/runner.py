@@ -465,16 +465,11 @@ def _run(config, run_dir, seeds, base_seed, resume, progress, log, aside, progre
         nonlocal compile_seconds, loaded_chunks
         if length not in compiled:
             t = time.perf_counter()
-            # A chunk stored by an earlier run of this program needs no trace (chunk_store).
-            name = (chunk_store.key(config_json, state, length)
-                    if chunk_store.covers(fns.env) else None)
-            compiled[length] = None if name is None else chunk_store.load(name)
-            if compiled[length] is None:
-                compiled[length] = chunk_fn.lower(state, np.int32(0), length).compile()
-                if name is not None:
-                    chunk_store.store(name, compiled[length])
-            else:
-                loaded_chunks += 1
+            # A chunk stored by an earlier run of this program needs no trace.
+            compiled[length], loaded = chunk_store.compiled_chunk(
+                config_json, fns.env, state, length,
+                lambda: chunk_fn.lower(state, np.int32(0), length).compile())
+            loaded_chunks += loaded
             compile_seconds += time.perf_counter() - t
             problem = _memory_problem(compiled[length], config)
             if not processes.every(problem is None):  # each process has its own memory
