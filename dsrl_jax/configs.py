@@ -290,6 +290,15 @@ _DEFAULTS: dict[str, dict[str, Any]] = {
         "ddpg": {"noise_std": 0.2, "grad_clip_norm": 10.0, "actor_lr": 3e-4,
                  "critic_hidden": (128, 128)},
     },
+    # quad's settings; the ascent step keeps quad's ratio to the radius
+    # (0.05 / 0.35), as its ball is in units of gain.
+    "quad_gain": {
+        "episodes": 200,
+        "omega_lr": 0.007,
+        "env": {"distance_power": 1.0, "cone_apex_depth": 0.5, "kappa": 2.0},
+        "ddpg": {"noise_std": 0.2, "grad_clip_norm": 10.0, "actor_lr": 3e-4,
+                 "critic_hidden": (128, 128)},
+    },
     # The sampled-data shield with its 0.5 s lateral lookahead (the env's
     # default; without it intermediate policies fly into states where no box
     # action keeps the row) and the apex 0.5 m below the landing site (at the

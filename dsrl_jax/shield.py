@@ -66,10 +66,11 @@ class ShieldInfo(NamedTuple):
     rows_b: jax.Array
 
 
-def shield_rows(env, x: jax.Array, omega_hat: jax.Array, params: ShieldParams):
-    """The rows ``A u + b >= 0`` the shield enforces in mode ``params.mode``."""
+def shield_rows(env, x: jax.Array, omega_hat: jax.Array, params: ShieldParams, u_rl=None):
+    """The rows ``A u + b >= 0`` the shield enforces in mode ``params.mode``
+    (``u_rl``, the proposal, for robust rows that depend on it)."""
     if params.mode == "robust":
-        return rows.robust_rows(env, x, omega_hat, params.kappa, params.rho)
+        return rows.robust_rows(env, x, omega_hat, params.kappa, params.rho, u_ref=u_rl)
     return rows.constraint_rows(env, x, omega_hat, params.kappa)
 
 
@@ -97,7 +98,7 @@ def rectify(
         zeros = jnp.zeros((k,), u_rl.dtype)
         info = ShieldInfo(zeros > 0, jnp.array(True), jnp.zeros((), u_rl.dtype), zeros, A, b)
         return jnp.clip(u_rl, lo, hi), info
-    A, b = shield_rows(env, x, omega_hat, params)
+    A, b = shield_rows(env, x, omega_hat, params, u_rl)
     u_r, qp_info = qp.solve(u_rl, A.astype(u_rl.dtype), b.astype(u_rl.dtype), lo, hi)
     info = ShieldInfo(
         qp_info.active, qp_info.feasible, qp_info.violation, qp_info.multipliers, A, b

@@ -16,8 +16,8 @@ from dsrl_jax.envs.dubins import rotation
 NAMES = ("dubins1", "dubins2", "quad", "quad2")
 
 
-def test_names_are_the_four_systems_the_three_disc_field_and_the_probe():
-    assert envs.names() == (*NAMES, "dubins1_discs", "probe")
+def test_names_are_the_four_systems_their_variants_and_the_probe():
+    assert envs.names() == (*NAMES, "dubins1_discs", "quad_gain", "probe")
 
 
 def test_three_disc_field_is_dubins1_with_three_barriers():

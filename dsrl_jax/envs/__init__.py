@@ -8,6 +8,8 @@ from dsrl_jax.envs.quad import (
     Quad2,
     Quad2Config,
     QuadConfig,
+    QuadGain,
+    QuadGainConfig,
     attitude_to_thrust,
     glide_slope_matrix,
     thrust_to_attitude,
@@ -16,7 +18,7 @@ from dsrl_jax.envs.registry import ENVIRONMENTS, make, names
 
 __all__ = [
     "ControlAffineEnv", "EnvConfig", "rk4_step", "Dubins1", "Dubins1Config", "Dubins2",
-    "Dubins2Config", "rotation", "Quad", "Quad2", "QuadConfig", "Quad2Config",
-    "attitude_to_thrust", "glide_slope_matrix", "thrust_to_attitude", "ENVIRONMENTS",
-    "make", "names", "Probe", "ProbeConfig",
+    "Dubins2Config", "rotation", "Quad", "Quad2", "QuadConfig", "Quad2Config", "QuadGain",
+    "QuadGainConfig", "attitude_to_thrust", "glide_slope_matrix", "thrust_to_attitude",
+    "ENVIRONMENTS", "make", "names", "Probe", "ProbeConfig",
 ]

@@ -178,6 +178,10 @@ class ControlAffineEnv(Env, abc.ABC):
 
     name: str = "base"
     config_cls: type[EnvConfig] = EnvConfig
+    # Whether w enters the input matrix (``disturbed_dynamics``): the rows'
+    # A then depends on w, and the robust rows take their worst case over
+    # the ball through the action (``dsrl_jax.rows.robust``).
+    control_uncertain: bool = False
 
     def __init__(self, config: EnvConfig):
         if not isinstance(config, self.config_cls):
@@ -251,6 +255,14 @@ class ControlAffineEnv(Env, abc.ABC):
     def ambiguity_mask(self) -> jax.Array:
         """(n,) 1 on the components of w the ambiguity set may move, else 0."""
         return components_mask(self.state_size, self.config.ambiguity_dims)
+
+    def disturbed_dynamics(self, x: jax.Array, w: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """Drift and input matrix under the disturbance w: ``(f(x) + w, g(x))``,
+        the additive disturbance of paper eq. noisysystem. An env whose w
+        enters the input matrix overrides this, ``transition`` and
+        ``control_uncertain``; the rows are built from this method."""
+        f, g = self.dynamics(x)
+        return f + w, g
 
     def vector_field(self, x: jax.Array, u: jax.Array) -> jax.Array:
         """Undisturbed ``f(x) + g(x) u``."""

@@ -172,6 +172,68 @@ class Quad(_QuadBase):
         return -self._cost(x_next)
 
 
+# How the robust rows of an env with control-matrix uncertainty take the
+# worst case over the ball (``QuadGainConfig.robust_inner``).
+ROBUST_INNER = ("cube", "linearised")
+
+
+@dataclasses.dataclass(frozen=True)
+class QuadGainConfig(QuadConfig):
+    """``quad`` whose thrust gains are uncertain: ``r' = (1 + w) * v - g e_z``.
+
+    w (3,) is each axis's thrust-gain deviation from 1 (dimensionless, e.g. a
+    mass or motor constant known to within a few percent), so the ambiguity
+    ball, the learned omega and the evaluation's shifts are in units of gain.
+    The disturbance multiplies the action: the rows' normal a depends on w,
+    and the robust rows' worst case over the ball depends on the action
+    (``dsrl_jax.rows.robust``).
+
+    Attributes:
+        robust_inner: how the ``robust`` shield takes the rows' worst case
+            over the ball. ``"cube"``: the rows at the 2^d vertices of the cube
+            of half-width rho around the centre (d the ambiguity set's size),
+            which contains the ball; the rows are affine in w, so a satisfied
+            set of them is a proof for every w in the ball. ``"linearised"``:
+            one row per barrier at the worst w for the policy's proposal (the
+            per-state linearisation; no proof for the corrected action).
+    """
+
+    rho: float = 0.05
+    disturbance_std: tuple[float, ...] = (0.01, 0.01, 0.01)
+    robust_inner: str = "cube"
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.robust_inner not in ROBUST_INNER:
+            raise ValueError(f"robust_inner must be one of {', '.join(ROBUST_INNER)}, got "
+                             f"{self.robust_inner!r}")
+        # Every gain in the ball (and the prior's 4-sigma range) must stay
+        # positive: a non-positive gain reverses or cancels the thrust.
+        worst = max(abs(m) + self.rho + 4 * s
+                    for m, s in zip(self.disturbance_mean, self.disturbance_std, strict=True))
+        if not worst < 1:
+            raise ValueError(f"thrust gains must stay positive: |disturbance_mean| + rho + "
+                             f"4 disturbance_std reaches {worst:.3g} >= 1")
+
+
+class QuadGain(Quad):
+    """``quad`` with uncertain per-axis thrust gains: ``r' = (1 + w) * v - g e_z``."""
+
+    name = "quad_gain"
+    config_cls = QuadGainConfig
+    control_uncertain = True
+
+    def disturbed_dynamics(self, x, w):
+        f, g = self.dynamics(x)
+        return f, g * (1.0 + w)[None, :]
+
+    def transition(self, x, u, w):
+        """The exact step of the gain-scaled velocity (constant over the step)."""
+        self._check_action(u)
+        f, g = self.disturbed_dynamics(x, w)
+        return x + self.config.dt * (f + g @ u)
+
+
 @dataclasses.dataclass(frozen=True)
 class Quad2Config(QuadConfig):
     """Double-integrator quadcopter, state (r, r'), thrust-vector acceleration.

@@ -9,10 +9,10 @@ from brax import envs as brax_envs
 from dsrl_jax.envs.base import ControlAffineEnv
 from dsrl_jax.envs.dubins import Dubins1, Dubins1Discs, Dubins2
 from dsrl_jax.envs.probe import Probe
-from dsrl_jax.envs.quad import Quad, Quad2
+from dsrl_jax.envs.quad import Quad, Quad2, QuadGain
 
 ENVIRONMENTS: dict[str, type[ControlAffineEnv]] = {
-    cls.name: cls for cls in (Dubins1, Dubins2, Quad, Quad2, Dubins1Discs, Probe)
+    cls.name: cls for cls in (Dubins1, Dubins2, Quad, Quad2, Dubins1Discs, QuadGain, Probe)
 }
 BRAX_PREFIX = "dsrl_"
 

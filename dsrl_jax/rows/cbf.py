@@ -1,8 +1,10 @@
 """Continuous-time CBF and HOCBF rows by automatic differentiation.
 
-For ``x' = f(x) + g(x) u + w`` and barriers ``h_j(x) >= 0`` with linear class-K
-gains, each barrier gives one row ``a_j . u + b_j >= 0`` (paper eqs. cbfeqt and
-minimaxcbf; the HOCBF definition of Xiao and Belta for relative degree 2):
+For ``x' = f(x) + g(x) u + w`` (or the env's ``disturbed_dynamics``
+``f_w(x) + g_w(x) u`` where w enters the input matrix) and barriers
+``h_j(x) >= 0`` with linear class-K gains, each barrier gives one row
+``a_j . u + b_j >= 0`` (paper eqs. cbfeqt and minimaxcbf; the HOCBF
+definition of Xiao and Belta for relative degree 2):
 
 - r = 1: ``H = dh/dx (f + g u + w) + k1 h``
   -> ``a = dh/dx g``, ``b = dh/dx (f + w) + k1 h``.
@@ -51,8 +53,8 @@ def _check_positive(kappa) -> None:
 
 def first_order_terms(env, x: jax.Array, omega: jax.Array, k1) -> jax.Array:
     """``psi1(x) = dh/dx (f(x) + w) + k1 h(x)`` for every barrier, shape (k,)."""
-    f, _ = env.dynamics(x)
-    h, lie = jax.jvp(env.barriers, (x,), (f + omega,))
+    drift, _ = env.disturbed_dynamics(x, omega)
+    h, lie = jax.jvp(env.barriers, (x,), (drift,))
     return lie + k1 * h
 
 
@@ -62,8 +64,7 @@ def continuous_rows(env, x, omega, kappa) -> tuple[jax.Array, jax.Array]:
     if not degrees or any(r not in (1, 2) for r in degrees):
         raise ValueError(f"need one relative degree (1 or 2) per barrier, got {degrees}")
     k1, k2 = split_kappa(kappa)
-    f, g = env.dynamics(x)
-    drift = f + omega
+    drift, g = env.disturbed_dynamics(x, omega)
     rows_a, rows_b = [], []
 
     if 1 in degrees:

@@ -3,16 +3,23 @@ shield; beyond the paper)."""
 
 from __future__ import annotations
 
+import itertools
+
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from dsrl_jax import ball
+from dsrl_jax import ball, qp
 from dsrl_jax.rows import sampled
 from dsrl_jax.rows.rows import unmargined_rows
 
 
-def robust_rows(env, x, center, kappa, rho, inner_steps: int = 8):
+def robust_rows(env, x, center, kappa, rho, inner_steps: int = 8, u_ref=None):
     """Rows tightened to their worst case over ``||w - center|| <= rho``.
+
+    For an env whose w enters the input matrix (``env.control_uncertain``)
+    this is ``control_robust_rows`` (``u_ref``, the policy's proposal, is
+    read by its ``linearised`` inner method only).
 
     The ball is restricted to ``env.config.ambiguity_dims`` (all components by
     default). Relative degree 1: the row's ``b`` is affine in w and ``A`` does
@@ -28,6 +35,8 @@ def robust_rows(env, x, center, kappa, rho, inner_steps: int = 8):
     position rate is then not a proven bound.
     """
     ball.check_rho(rho)
+    if env.control_uncertain:
+        return control_robust_rows(env, x, center, kappa, rho, u_ref)
     degrees = tuple(env.relative_degrees)
     # The margin is not affine in w; it is taken at its own worst case over the
     # ball and subtracted at the end.
@@ -59,3 +68,84 @@ def robust_rows(env, x, center, kappa, rho, inner_steps: int = 8):
     b = jnp.where(is_one, first_order, jnp.minimum(b_w, first_order))
     A = jnp.where(is_one[:, None], A_c, A_w)
     return A, b - margin
+
+
+def _ambiguity_dims(env) -> tuple[int, ...]:
+    dims = env.config.ambiguity_dims
+    return tuple(range(env.state_size)) if dims is None else tuple(dims)
+
+
+def cube_vertices(env, center, rho) -> jax.Array:
+    """The 2^d vertices ``center + rho s``, s in {-1, 1}^d on the ambiguity
+    set's d components: the cube they span contains the ball."""
+    dims = _ambiguity_dims(env)
+    signs = np.array(list(itertools.product((-1.0, 1.0), repeat=len(dims))))
+    steps = np.zeros((len(signs), env.state_size))
+    steps[:, dims] = signs
+    return center[None, :] + rho * jnp.asarray(steps, center.dtype)
+
+
+def control_robust_rows(env, x, center, kappa, rho, u_ref=None):
+    """Robust rows when w enters the input matrix (``env.control_uncertain``).
+
+    Row j is ``phi_j(w, u) = a_j(w) . u + b_j(w)``, affine in w for such an
+    env (``envs.quad.QuadGain``: the gain scales the action). Its infimum
+    over the ball is ``phi_j(c, u) - rho ||d phi_j / dw||`` with the gradient
+    ``da_j/dw u + db_j/dw``: it depends on the action, so the robust set is a
+    second-order cone in u, not a half-space, and has no closed form as rows
+    of the QP (``worst_case_values`` evaluates it at a given u).
+    ``env.config.robust_inner`` picks the rows that stand in for it:
+
+    - ``cube``: the rows at the 2^d vertices of the cube of half-width rho
+      (``cube_vertices``). An affine function's minimum over the cube is at a
+      vertex and the cube contains the ball, so the rows hold for every w in
+      the ball: a proof, at most sqrt(d) times more cautious than the cone
+      (``||g||_1 <= sqrt(d) ||g||``). 2^d rows per barrier.
+    - ``linearised``: per barrier, the row at the worst w for the proposal,
+      ``w_j = c - rho g_j / ||g_j||`` with g_j the gradient at ``u_ref``
+      (held fixed in the derivative, as an active set is). It is the cone's
+      tangent at the proposal: exact where the shield leaves the proposal
+      alone, optimistic for an action it moves.
+
+    The margin is taken at its own worst case over the ball, as for the
+    additive rows.
+    """
+    margin = sampled.margin(env, x, center, rho, kappa=kappa)
+    inner = env.config.robust_inner
+    if inner == "cube":
+        vertices = cube_vertices(env, center, rho)
+        count = vertices.shape[0] * env.num_barriers
+        if count > qp.MAX_ROWS:
+            raise ValueError(f"robust_inner 'cube' needs {count} rows (2^d per barrier), more "
+                             f"than the QP's {qp.MAX_ROWS}; restrict env.ambiguity_dims")
+        A, b = jax.vmap(lambda w: unmargined_rows(env, x, w, kappa))(vertices)
+        return A.reshape(count, -1), (b - margin[None, :]).reshape(count)
+    if u_ref is None:
+        raise ValueError("robust_inner 'linearised' needs the policy's proposal u_ref")
+    u_fixed = jax.lax.stop_gradient(u_ref)
+    grad = _value_gradient(env, x, center, kappa, u_fixed)
+    gnorm = jnp.linalg.norm(grad, axis=-1)
+    safe = jnp.where(gnorm > 0, gnorm, 1.0)
+    worst = jax.lax.stop_gradient(center[None, :] - rho * grad / safe[:, None])
+    rows_at = jax.vmap(lambda j, w: tuple(r[j] for r in unmargined_rows(env, x, w, kappa)))
+    A, b = rows_at(jnp.arange(env.num_barriers), worst)
+    return A, b - margin
+
+
+def _value_gradient(env, x, center, kappa, u):
+    """``d phi_j / dw`` (k, n) at the centre, on the ambiguity set's components."""
+    def value(w):
+        A, b = unmargined_rows(env, x, w, kappa)
+        return A @ u + b
+
+    return jax.jacfwd(value)(center) * env.ambiguity_mask.astype(center.dtype)
+
+
+def worst_case_values(env, x, u, center, kappa, rho) -> jax.Array:
+    """``min over the ball of phi_j(w, u)`` minus the margin, per barrier (k,):
+    exact for rows affine in w (``control_robust_rows``); u is safe for every
+    w in the ball iff all are >= 0."""
+    A, b = unmargined_rows(env, x, center, kappa)
+    grad = _value_gradient(env, x, center, kappa, u)
+    margin = sampled.margin(env, x, center, rho, kappa=kappa)
+    return A @ u + b - rho * jnp.linalg.norm(grad, axis=-1) - margin

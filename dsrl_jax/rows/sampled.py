@@ -122,11 +122,35 @@ def _quad_margin(env, x, omega, rho, kappa):
     hi = jnp.asarray(c.action_high, omega.dtype) - jnp.asarray([0.0, 0.0, c.gravity],
                                                                omega.dtype) + omega
     reach = jnp.maximum(jnp.abs(lo), jnp.abs(hi)) + rho
+    return _cone_step_margin(env, x, reach)
+
+
+def _cone_step_margin(env, x, reach):
+    """``_quad_margin`` for a bound ``reach`` (3,) on ``|d_i|`` over the box."""
+    c = env.config
     out = c.dt * _cot2(env) * jnp.sum(reach[:2] ** 2)
     if c.cone_nappes == 1:
         z = x[2] - jnp.asarray(c.apex[2], x.dtype)
         out = out + jnp.where(z < c.dt * reach[2], c.dt * reach[2] ** 2, 0.0)
     return out[None]
+
+
+def _quad_gain_margin(env, x, omega, rho, kappa):
+    """``_quad_margin`` for ``d = (1 + w) * u - g e_z`` (``envs.quad.QuadGain``).
+
+    Over the box ``|d_i|`` is largest at an end of ``[lo_i, hi_i]`` (d_i is
+    affine in u_i), and a gain within ``rho`` of ``1 + w_i`` adds at most
+    ``rho max(|lo_i|, |hi_i|)``.
+    """
+    del kappa
+    c = env.config
+    lo = jnp.asarray(c.action_low, omega.dtype)
+    hi = jnp.asarray(c.action_high, omega.dtype)
+    g = jnp.asarray([0.0, 0.0, c.gravity], omega.dtype)
+    gain = 1.0 + omega
+    reach = (jnp.maximum(jnp.abs(gain * lo - g), jnp.abs(gain * hi - g))
+             + rho * jnp.maximum(jnp.abs(lo), jnp.abs(hi)))
+    return _cone_step_margin(env, x, reach)
 
 
 # ----- quad2: the HOCBF of the sampled double integrator ----------------------
@@ -326,5 +350,6 @@ def _dubins2_barrier(env, x, omega, rho, kappa):
 
 
 register("quad", margin=_quad_margin)
+register("quad_gain", margin=_quad_gain_margin)
 register("quad2", rows=_quad2_rows, margin=_quad2_margin, barrier=_quad2_barrier)
 register("dubins2", rows=_dubins2_rows, margin=_dubins2_margin, barrier=_dubins2_barrier)
