@@ -126,12 +126,14 @@ class LoadedPolicy:
         omega = self.omega[self.seed_index(seed)] if omega_hat is None else omega_hat
         return make_policy(self.config, self.seed_params(seed), omega, self.actor(seed))
 
-    def with_shield(self, mode: str, omega=None) -> LoadedPolicy:
+    def with_shield(self, mode: str, omega=None, **overrides) -> LoadedPolicy:
         """The same actors behind another shield: ``mode`` with ``omega`` per
         seed (seeds, n), by default the run's own omega when ``mode`` is the
         run's shield and the prior's mean otherwise (what the nominal and
-        robust shields are built around)."""
-        config = self.config.override(shield=mode)
+        robust shields are built around). ``overrides`` (dotted config
+        fields, e.g. ``**{"env.robust_inner": "linearised"}``) change how that
+        shield builds its rows."""
+        config = self.config.override(shield=mode, **overrides)
         if omega is None:
             centre = config.make_env().disturbance_mean
             omega = self.omega if mode == self.shield else jnp.tile(centre[None],

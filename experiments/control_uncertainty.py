@@ -1,0 +1,176 @@
+"""Where learning omega is needed: quad_gain, whose uncertain thrust gains enter the input matrix.
+
+With an additive disturbance the rows' worst case over the ball is a closed
+form per state (the ``robust`` shield). When the disturbance scales the
+action, the worst case depends on the action too: the robust set is a
+second-order cone in u (docs/method.md, "Uncertainty in the input matrix").
+On the policies ``compare`` trained for ``quad_gain`` this script measures
+each trained shielded policy behind
+
+- its own shield (``nominal``: the prior's gains; ``dsrl*``: the learned
+  single-level omega; ``robust``: the cube rows),
+- the cube rows (``robust_inner = "cube"``, a proof for every gain in the
+  ball), and
+- the linearised rows (``robust_inner = "linearised"``, per state the worst
+  gains for the policy's proposal),
+
+under the refined adversary and without a shift, and, on unshifted
+episodes, how many executed actions are safe for every gain in the ball
+(exactly, ``rows.robust.worst_case_values``).
+
+Run: .venv/bin/python -m experiments.control_uncertainty [--episodes 32]
+Reads results/quad_gain/ (trained by ``python -m dsrl_jax compare --env
+quad_gain --out results/quad_gain`` when missing); writes
+results/control_uncertainty_quad_gain.json and its copy in docs/results/.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dsrl_jax import configs, evaluate, rollout
+from dsrl_jax.experiment import compare
+from dsrl_jax.policy import LoadedPolicy, load_policy
+from dsrl_jax.rows import robust
+from experiments.common import JOBS, SEEDS, cached_comparison, env_dir, write_result
+
+ENV = "quad_gain"
+SHIFTS = ("refined", "nominal")
+# An executed action counts as safe for the whole ball when its exact worst
+# case is above -TOL: the rows are O(1..100) in float32, where the QP's own
+# certificate allows ~2048 eps of that scale (~2.4e-2); TOL sits above it so
+# that only actions the rows did not account for are counted.
+TOL = 5e-2
+EVAL_EPISODES = 32  # compare's evaluation episodes per seed (its figures are reused)
+
+
+def shielded_modes() -> tuple[str, ...]:
+    return tuple(m for m in compare.MODES if m != "none")
+
+
+def comparison(seeds: int = SEEDS) -> dict:
+    cached = cached_comparison(ENV, seeds)
+    if cached is not None:
+        return cached
+    return compare.compare(configs.get(ENV), env_dir(ENV), seeds=seeds, progress=True,
+                           jobs=JOBS)
+
+
+def behind(policy: LoadedPolicy, inner: str) -> LoadedPolicy:
+    """``policy``'s actors behind the robust shield with ``inner`` rows, built
+    around the prior's gains."""
+    centre = policy.env.disturbance_mean
+    return policy.with_shield("robust", jnp.tile(centre[None], (policy.num_seeds, 1)),
+                              **{"env.robust_inner": inner})
+
+
+def exact_safety(policy: LoadedPolicy, episodes: int) -> dict:
+    """On unshifted episodes (prior-mean gains, the evaluation's starts), how
+    many executed actions fail the exact worst case over the ball."""
+    env, params = policy.env, policy.shield_params
+    centre, rho, kappa = env.disturbance_mean, env.config.rho, env.config.kappa
+    keys = jax.random.split(evaluate.eval_key(), episodes)
+    x0s = jax.vmap(env.sample_initial_state)(keys)
+    unsafe, steps, episodes_unsafe, worst = 0, 0, 0, np.inf
+    for seed in range(policy.num_seeds):
+        actor, omega = policy.actor(seed), policy.omega[seed]
+
+        def one(x0, actor=actor, omega=omega):
+            traj = rollout.rollout(env, actor, x0, centre, omega, params)
+            return jax.vmap(lambda x, u: jnp.min(
+                robust.worst_case_values(env, x, u, centre, kappa, rho)))(
+                    traj.states[:-1], traj.actions)
+
+        values = np.asarray(jax.jit(jax.vmap(one))(x0s))
+        bad = values < -TOL
+        unsafe += int(bad.sum())
+        steps += bad.size
+        episodes_unsafe += int(bad.any(axis=1).sum())
+        worst = min(worst, float(values.min()))
+    return {"unsafe_steps": unsafe, "steps": steps, "unsafe_share": unsafe / steps,
+            "episodes_with_unsafe_step": episodes_unsafe,
+            "episodes": episodes * policy.num_seeds, "min_worst_case_value": worst}
+
+
+def _figures(res: dict) -> dict:
+    pooled, across = res["pooled"], res["across_seeds"]
+    return {"violation_rate": pooled["violation_rate"],
+            "worst_seed_violation_rate": max(s["violation_rate"] for s in res["per_seed"]),
+            "success_rate": across["success_rate"]["mean"]}
+
+
+def measure(episodes: int, log=print) -> dict:
+    comp = comparison()
+    rows = []
+    for mode in shielded_modes():
+        trained = load_policy(env_dir(ENV) / mode)
+        shields = {"own": trained, "linearised": behind(trained, "linearised")}
+        if mode != "robust":  # robust's own shield is the cube rows
+            shields["cube"] = behind(trained, "cube")
+        for shield, policy in shields.items():
+            entry = {"policy": mode, "shield": shield}
+            for shift in SHIFTS:
+                cached = _cached(comp, mode, shield, shift) if episodes == EVAL_EPISODES else None
+                if cached is None:
+                    log(f"[{ENV}] {mode} policy behind the {shield} shield under {shift}")
+                    cached = evaluate.evaluate(policy, shift, episodes)
+                entry[shift] = _figures(cached)
+            log(f"[{ENV}] {mode} policy behind the {shield} shield: exact worst case")
+            entry["exact"] = exact_safety(policy, episodes)
+            rows.append(entry)
+    return {"env": ENV, "episodes_per_seed": episodes, "seeds": SEEDS,
+            "rho": configs.get(ENV).rho, "tolerance": TOL, "machine": comp.get("machine"),
+            "rows": rows}
+
+
+def _cached(comp: dict, mode: str, shield: str, shift: str) -> dict | None:
+    """The comparison's own evaluation of this pair, where it made one: the
+    trained mode itself, and the deployed ``<mode>+robust`` rows (cube)."""
+    if shield == "own":
+        key = mode
+    elif shield == "cube":
+        key = f"{mode}+{compare.DEPLOY_SHIELD}"
+    else:
+        return None
+    return comp["modes"].get(key, {}).get("eval", {}).get(shift)
+
+
+def markdown(result: dict) -> str:
+    lines = [f"`{result['env']}`, gain ball of radius {result['rho']}, "
+             f"{result['seeds']} seeds x {result['episodes_per_seed']} episodes: violations "
+             "pooled (worst seed) and success under the refined adversary, success without a "
+             "shift, and the unshifted steps whose action fails the exact worst case over "
+             "the ball.", "",
+             "| policy trained with | shield | violations (worst seed) | success | "
+             "success, no shift | steps not safe for the ball |",
+             "|---|---|---|---|---|---|"]
+    for r in result["rows"]:
+        ref, nom, ex = r["refined"], r["nominal"], r["exact"]
+        lines.append(f"| {r['policy']} | {r['shield']} | {ref['violation_rate']:.1%} "
+                     f"({ref['worst_seed_violation_rate']:.0%}) | {ref['success_rate']:.0%} | "
+                     f"{nom['success_rate']:.0%} | {ex['unsafe_share']:.2%} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--episodes", type=int, default=EVAL_EPISODES)
+    args = p.parse_args(argv)
+    if args.episodes < 1:
+        print(f"error: --episodes must be >= 1, got {args.episodes}", file=sys.stderr)
+        return 2
+    result = measure(args.episodes)
+    result["markdown"] = markdown(result)
+    path = write_result(f"control_uncertainty_{ENV}", result)
+    print(result["markdown"])
+    print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
