@@ -104,9 +104,7 @@ def make_train_fns(config: Config) -> TrainFns:
         params = hyper.shield_params(config.shield)
         shield_fn = shield_lib.make_shield_fn(env, omega_hat, params)
         if metric_shape is None:
-            metric_shape = jax.eval_shape(
-                lambda l, b, k: update(l, b, k, shield_fn, hyper), state.learner, state.buffer,
-                key)[1]
+            metric_shape = ddpg.update_metrics_shape(state.learner, state.buffer.data)
 
         def do_update(learner_state, buffer, k):
             return update(learner_state, buffer, k, shield_fn, hyper)

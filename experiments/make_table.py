@@ -616,7 +616,21 @@ def doc_blocks(results) -> dict[tuple[str, str], str]:
         reach = COMMITTED / f"diagnose_robust_reach_{env}.json"
         if reach.exists():
             blocks[robust_reach_markers(env)] = robust_reach(json.loads(reach.read_text()))
+    gains = COMMITTED / "control_uncertainty_quad_gain.json"
+    if gains.exists():
+        blocks[CONTROL_UNCERTAINTY_MARKERS] = control_uncertainty(json.loads(gains.read_text()))
     return blocks
+
+
+CONTROL_UNCERTAINTY_MARKERS = ("<!-- control_uncertainty:start -->",
+                               "<!-- control_uncertainty:end -->")
+
+
+def control_uncertainty(result: dict) -> str:
+    """``experiments.control_uncertainty``'s table and the machine it ran on."""
+    return (result["markdown"].rstrip("\n") + f"\n\nMachine: {result.get('machine')}. "
+            "Command: `python -m experiments.control_uncertainty` (trains `quad_gain` with "
+            "`compare` when `results/quad_gain/` lacks it).\n")
 
 
 def replace_block(text: str, body: str, start: str = START, end: str = END) -> str:

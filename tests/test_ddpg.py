@@ -518,3 +518,23 @@ def test_intervention_penalty_is_the_stated_term_and_pulls_the_proposal_back():
     assert float(jnp.sum(after**2)) < float(jnp.sum(u**2))
     with pytest.raises(ValueError, match="intervention_penalty"):
         dataclasses.replace(CFG, intervention_penalty=-1.0)
+
+
+@pytest.mark.parametrize("x64", [False, True])
+@pytest.mark.parametrize("twin", [False, True])
+def test_update_metrics_shape_is_the_updates_own(x64, twin):
+    """The trainer's warm-up branch returns zeros of ``update_metrics_shape``
+    where the update branch returns the update's metrics: a `cond` needs both
+    alike, in float32 and under x64 (where the batch, not the parameters, is
+    float64), with one critic head or two."""
+    from dsrl_jax.learner.ddpg import update_metrics_shape
+
+    cfg = dataclasses.replace(CFG, twin_critics=twin)
+    with jax.enable_x64(x64):
+        batch = jax.tree.map(lambda a: jnp.asarray(np.asarray(a), jnp.result_type(float)
+                                                   if a.dtype.kind == "f" else a.dtype),
+                             BATCH)
+        state = ddpg_init(KEY, cfg, O, LOW, HIGH)
+        want = jax.eval_shape(lambda s, b: ddpg_update(s, b, KEY, cfg, clip_shield), state,
+                              batch)[1]
+        assert update_metrics_shape(state, batch) == want

@@ -275,6 +275,23 @@ def polyak(online, target, tau: float):
     return optax.incremental_update(online, target, tau)
 
 
+def update_metrics_shape(state: DDPGState, batch: Transition) -> dict[str, jax.ShapeDtypeStruct]:
+    """The structure of ``ddpg_update``'s metrics, without tracing the update
+    (the trainer's warm-up branch returns zeros of it; a trace of the update
+    is a sizeable share of a training chunk's trace time). The losses and
+    values promote the parameters' dtype with the batch's (float64 under
+    x64), the gradient norms keep the parameters'."""
+    params = jax.tree.leaves(state.critic_params)[0].dtype
+    values = jnp.result_type(params, batch.reward.dtype)
+    out = {name: jax.ShapeDtypeStruct((), values) for name in _VALUE_METRICS}
+    out.update({name: jax.ShapeDtypeStruct((), params) for name in _GRADIENT_METRICS})
+    return {**out, "finite": jax.ShapeDtypeStruct((), jnp.bool_)}
+
+
+_VALUE_METRICS = ("critic_loss", "actor_loss", "q_mean", "target_mean")
+_GRADIENT_METRICS = ("critic_grad_norm", "actor_grad_norm")
+
+
 def ddpg_update(
     state: DDPGState,
     batch: Transition,
