@@ -27,7 +27,9 @@ results/control_uncertainty_quad_gain.json and its copy in docs/results/.
 from __future__ import annotations
 
 import argparse
+import shutil
 import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -35,9 +37,19 @@ import numpy as np
 
 from dsrl_jax import configs, evaluate, rollout
 from dsrl_jax.experiment import compare
+from dsrl_jax.experiment.plots import targets_figure
 from dsrl_jax.policy import LoadedPolicy, load_policy
 from dsrl_jax.rows import robust
-from experiments.common import JOBS, SEEDS, cached_comparison, env_dir, write_result
+from experiments import make_table
+from experiments.common import (
+    JOBS,
+    RESULTS,
+    SEEDS,
+    cached_comparison,
+    env_dir,
+    write_json,
+    write_result,
+)
 
 ENV = "quad_gain"
 SHIFTS = ("refined", "nominal")
@@ -157,6 +169,23 @@ def markdown(result: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+SHIELD_TITLES = {"own": "each policy's own shield", "cube": "robust, cube rows",
+                 "linearised": "robust, linearised rows"}
+
+
+def figure_panels(result: dict) -> list[dict]:
+    """One panel per shield, a point per trained policy (refined adversary)."""
+    panels = []
+    for shield, title in SHIELD_TITLES.items():
+        points = [{"mode": r["policy"], "success": r["refined"]["success_rate"],
+                   "violation": r["refined"]["violation_rate"], "deployed": shield != "own"}
+                  for r in result["rows"] if r["shield"] == shield]
+        panels.append({"env": f"{result['env']}: {title}", "adversary": "refined",
+                       "success_floor": 0.9,
+                       "violation_ceiling": make_table.POOLED_MAX_VIOLATION, "points": points})
+    return panels
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--episodes", type=int, default=EVAL_EPISODES)
@@ -167,8 +196,16 @@ def main(argv=None) -> int:
     result = measure(args.episodes)
     result["markdown"] = markdown(result)
     path = write_result(f"control_uncertainty_{ENV}", result)
+    panels = figure_panels(result)
+    write_json(RESULTS / f"fig_control_uncertainty_{ENV}.json", panels)
+    fig = targets_figure(panels, RESULTS / f"fig_control_uncertainty_{ENV}.png",
+                         title="Trained policies behind each shield (colour: the shield they "
+                               "trained behind); the shaded corner: <= 2% violations, >= 90% "
+                               "success")
+    Path("docs/figures").mkdir(parents=True, exist_ok=True)
+    shutil.copy2(fig, Path("docs/figures") / fig.name)  # the copy results.md shows
     print(result["markdown"])
-    print(f"wrote {path}")
+    print(f"wrote {path} and {fig}")
     return 0
 
 

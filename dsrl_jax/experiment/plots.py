@@ -258,7 +258,11 @@ def sweep_figure(result: dict, out) -> Path:
     return Path(out)
 
 
-def targets_figure(panels: list[dict], out) -> Path:
+TARGETS_TITLE = ("Per shield mode: ▲ trained as <mode>, deployed behind robust; ● trained "
+                 "and deployed behind one shield")
+
+
+def targets_figure(panels: list[dict], out, title: str = TARGETS_TITLE) -> Path:
     """Violations against success per shield mode, one panel per env, with the
     targets' corner shaded. ``panels``: dicts with ``env``, ``adversary``, the
     ``success_floor`` and ``violation_ceiling`` of the targets, and ``points``
@@ -290,8 +294,7 @@ def targets_figure(panels: list[dict], out) -> Path:
     axes[0][0].set_ylabel("violation rate, pooled over seeds")
     widest = max(axes[0], key=lambda ax: len(ax.get_legend_handles_labels()[1]))
     fig.legend(*widest.get_legend_handles_labels(), fontsize=7, loc="center right")
-    fig.suptitle("Per shield mode: ▲ trained as <mode>, deployed behind robust; ● trained "
-                 "and deployed behind one shield", fontsize=8)
+    fig.suptitle(title, fontsize=8)
     fig.tight_layout(rect=(0, 0, 0.86, 1))
     fig.savefig(out)
     plt.close(fig)
