@@ -21,7 +21,9 @@ episodes, how many executed actions are safe for every gain in the ball
 Run: .venv/bin/python -m experiments.control_uncertainty [--episodes 32]
 Reads results/quad_gain/ (trained by ``python -m dsrl_jax compare --env
 quad_gain --out results/quad_gain`` when missing); writes
-results/control_uncertainty_quad_gain.json and its copy in docs/results/.
+results/control_uncertainty_quad_gain.json and its copy in docs/results/ (with the
+comparison, docs/results/quad_gain.json) and the figure
+docs/figures/fig_control_uncertainty_quad_gain.png.
 """
 
 from __future__ import annotations
@@ -42,6 +44,7 @@ from dsrl_jax.policy import LoadedPolicy, load_policy
 from dsrl_jax.rows import robust
 from experiments import make_table
 from experiments.common import (
+    COMMITTED,
     JOBS,
     RESULTS,
     SEEDS,
@@ -109,6 +112,37 @@ def exact_safety(policy: LoadedPolicy, episodes: int) -> dict:
             "episodes": episodes * policy.num_seeds, "min_worst_case_value": worst}
 
 
+def _plant_metrics(env, policy_fn, omega_hat, params, x0, w):
+    """One evaluation episode's violation and how far its plant's gains lie
+    from the ball's centre (the prior mean), in the 2- and max-norms."""
+    traj = rollout.rollout(env, policy_fn, x0, w, omega_hat, params)
+    offset = w - env.disturbance_mean
+    return {"violation": jnp.min(traj.barriers) < 0, "norm": jnp.linalg.norm(offset),
+            "max_norm": jnp.max(jnp.abs(offset))}
+
+
+def violations_by_plant(policy: LoadedPolicy, res: dict, episodes: int) -> dict:
+    """Replays the refined adversary's episodes (its per-seed shift, the
+    evaluation's keys) and sorts the violating ones by where the plant's
+    gains lie: the shifted prior's draw can leave the ball (and the cube)
+    that the robust rows cover."""
+    env = policy.env
+    keys = jax.random.split(evaluate.eval_key(), episodes)
+    size = env.config.shift_size
+    fn = evaluate._episode_fn(policy, _plant_metrics)
+    count = {"violating": 0, "inside_ball": 0, "inside_cube": 0}
+    for entry in res["per_seed"]:
+        direction = jnp.asarray(entry["direction"], jnp.float32)
+        shifts = jnp.tile(size * direction[None], (episodes, 1))
+        m = jax.device_get(fn(policy.seed_params(entry["seed"]), policy.omega[entry["seed"]],
+                              shifts, keys))
+        bad = np.asarray(m["violation"])
+        count["violating"] += int(bad.sum())
+        count["inside_ball"] += int((bad & (m["norm"] <= env.config.rho)).sum())
+        count["inside_cube"] += int((bad & (m["max_norm"] <= env.config.rho)).sum())
+    return count
+
+
 def _figures(res: dict) -> dict:
     pooled, across = res["pooled"], res["across_seeds"]
     return {"violation_rate": pooled["violation_rate"],
@@ -132,6 +166,9 @@ def measure(episodes: int, log=print) -> dict:
                     log(f"[{ENV}] {mode} policy behind the {shield} shield under {shift}")
                     cached = evaluate.evaluate(policy, shift, episodes)
                 entry[shift] = _figures(cached)
+                if shift == "refined":
+                    entry["refined"]["violations_by_plant"] = violations_by_plant(
+                        policy, cached, episodes)
             log(f"[{ENV}] {mode} policy behind the {shield} shield: exact worst case")
             entry["exact"] = exact_safety(policy, episodes)
             rows.append(entry)
@@ -154,17 +191,20 @@ def _cached(comp: dict, mode: str, shield: str, shift: str) -> dict | None:
 
 def markdown(result: dict) -> str:
     lines = [f"`{result['env']}`, gain ball of radius {result['rho']}, "
-             f"{result['seeds']} seeds x {result['episodes_per_seed']} episodes: violations "
-             "pooled (worst seed) and success under the refined adversary, success without a "
-             "shift, and the unshifted steps whose action fails the exact worst case over "
+             f"{result['seeds']} seeds x {result['episodes_per_seed']} episodes: under the "
+             "refined adversary, violations pooled (worst seed), how many violating episodes "
+             "had the plant's gains inside the ball, and success; success without a shift; "
+             "and the share of unshifted steps whose action fails the exact worst case over "
              "the ball.", "",
-             "| policy trained with | shield | violations (worst seed) | success | "
-             "success, no shift | steps not safe for the ball |",
-             "|---|---|---|---|---|---|"]
+             "| policy trained with | shield | violations (worst seed) | of them, gains "
+             "inside the ball | success | success, no shift | steps not safe for the ball |",
+             "|---|---|---|---|---|---|---|"]
     for r in result["rows"]:
         ref, nom, ex = r["refined"], r["nominal"], r["exact"]
+        by_plant = ref["violations_by_plant"]
         lines.append(f"| {r['policy']} | {r['shield']} | {ref['violation_rate']:.1%} "
-                     f"({ref['worst_seed_violation_rate']:.0%}) | {ref['success_rate']:.0%} | "
+                     f"({ref['worst_seed_violation_rate']:.0%}) | {by_plant['inside_ball']} of "
+                     f"{by_plant['violating']} | {ref['success_rate']:.0%} | "
                      f"{nom['success_rate']:.0%} | {ex['unsafe_share']:.2%} |")
     return "\n".join(lines) + "\n"
 
@@ -202,6 +242,8 @@ def main(argv=None) -> int:
                          title="Trained policies behind each shield (colour: the shield they "
                                "trained behind); the shaded corner: <= 2% violations, >= 90% "
                                "success")
+    # The comparison behind the own and cube rows, committed beside the result.
+    shutil.copy2(env_dir(ENV) / "comparison.json", COMMITTED / f"{ENV}.json")
     Path("docs/figures").mkdir(parents=True, exist_ok=True)
     shutil.copy2(fig, Path("docs/figures") / fig.name)  # the copy results.md shows
     print(result["markdown"])
