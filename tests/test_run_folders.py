@@ -287,6 +287,8 @@ def test_the_cache_is_off_or_left_to_jax_when_asked(tmp_path):
     assert xla_cache.default_folder({"XDG_CACHE_HOME": str(tmp_path)}) == want
     assert xla_cache.default_folder({}).parts[-4:-1] == (".cache", "dsrl_jax", "xla")
     assert xla_cache.enable({xla_cache.ENV_VAR: "off"}) is None
+    for word in ("0", "false", "No", "OFF"):  # never a folder named "0" in the working dir
+        assert xla_cache.enable({xla_cache.ENV_VAR: word}) is None
     theirs = str(tmp_path / "theirs")
     assert str(xla_cache.enable({"JAX_COMPILATION_CACHE_DIR": theirs})) == theirs
     blocker = tmp_path / "file"

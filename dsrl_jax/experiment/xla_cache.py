@@ -8,7 +8,8 @@ is the same, and so are the numbers.
 
 The command line uses it unless told not to (the library never changes
 JAX's global configuration): in ``$DSRL_JAX_CACHE`` if that names a folder,
-off if it is ``off``, and otherwise in the user's cache folder
+off if it is ``off`` (or ``0``, ``false``, ``no``: words a user means as off,
+never taken as a folder's name), and otherwise in the user's cache folder
 (``$XDG_CACHE_HOME`` or ``~/.cache``) under ``dsrl_jax/xla/<cpu key>``. A
 cache JAX was already given through its own ``JAX_COMPILATION_CACHE_DIR`` is
 left as it is. The default folder is one per processor model and feature
@@ -29,6 +30,7 @@ import jax
 from dsrl_jax.experiment import machine
 
 ENV_VAR = "DSRL_JAX_CACHE"
+OFF = ("off", "0", "false", "no")
 # Oldest entries are evicted beyond this size (a default chunk is ~1 MB).
 MAX_BYTES = 2 * 2**30
 
@@ -45,7 +47,7 @@ def enable(env=os.environ) -> Path | None:
     if env.get("JAX_COMPILATION_CACHE_DIR"):
         return Path(env["JAX_COMPILATION_CACHE_DIR"])
     value = env.get(ENV_VAR, "")
-    if value.lower() == "off":
+    if value.strip().lower() in OFF:
         return None
     folder = Path(value) if value else default_folder(env)
     try:
