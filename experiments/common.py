@@ -14,6 +14,8 @@ RESULTS = Path("results")
 COMMITTED = Path("docs/results")  # what the README cites; results/ is not committed
 # The paper's three systems and quad2, the double-integrator quad (beyond the paper).
 ENVS = ("dubins1", "dubins2", "quad", "quad2")
+# Variants compared on their own (docs/results.md), outside the README table.
+VARIANTS = ("quad_gain",)
 SEEDS = 5
 JOBS = 2  # modes trained at once (dsrl_jax.compare.compare)
 
@@ -62,11 +64,13 @@ def write_result(name: str, data) -> Path:
     return write_json(COMMITTED / f"{name}.json", data)
 
 
-def env_argument(doc: str, default: str, argv=None, **extra) -> argparse.Namespace:
-    """The ``--env`` command line of a diagnosis script; ``extra`` adds integer
-    options with their defaults (``episodes=32`` gives ``--episodes``)."""
+def env_argument(doc: str, default: str, argv=None, choices=ENVS,
+                 **extra) -> argparse.Namespace:
+    """The ``--env`` command line of a diagnosis script (one of ``choices``);
+    ``extra`` adds integer options with their defaults (``episodes=32`` gives
+    ``--episodes``)."""
     parser = argparse.ArgumentParser(description=doc.splitlines()[0])
-    parser.add_argument("--env", default=default, choices=ENVS)
+    parser.add_argument("--env", default=default, choices=choices)
     for name, value in extra.items():
         parser.add_argument(f"--{name}", type=int, default=value)
     return parser.parse_args(argv)

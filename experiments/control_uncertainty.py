@@ -1,4 +1,4 @@
-"""Where learning omega is needed: quad_gain, whose uncertain thrust gains enter the input matrix.
+"""Thrust gains in the input matrix (quad_gain): one learned omega, cube and linearised rows.
 
 With an additive disturbance the rows' worst case over the ball is a closed
 form per state (the ``robust`` shield). When the disturbance scales the
@@ -37,7 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dsrl_jax import configs, evaluate, rollout
+from dsrl_jax import configs, evaluate, rollout, rows
 from dsrl_jax.experiment import compare
 from dsrl_jax.experiment.plots import targets_figure
 from dsrl_jax.policy import LoadedPolicy, load_policy
@@ -56,11 +56,13 @@ from experiments.common import (
 
 ENV = "quad_gain"
 SHIFTS = ("refined", "nominal")
-# An executed action counts as safe for the whole ball when its exact worst
-# case is above -TOL: the rows are O(1..100) in float32, where the QP's own
-# certificate allows ~2048 eps of that scale (~2.4e-2); TOL sits above it so
-# that only actions the rows did not account for are counted.
-TOL = 5e-2
+# An executed action counts as failing the worst case over the ball when its
+# exact worst-case value is below -ROUNDING eps times the value's scale
+# (|a|_1 max|u| + |b| + margin at the centre): the float32 rounding of that
+# value and of the QP's answer on its active rows is a few eps of the scale
+# (the active-set method accepts 32 eps), so only actions the rows did not
+# account for are counted.
+ROUNDING = 64
 EVAL_EPISODES = 32  # compare's evaluation episodes per seed (its figures are reused)
 
 
@@ -97,12 +99,11 @@ def exact_safety(policy: LoadedPolicy, episodes: int) -> dict:
 
         def one(x0, actor=actor, omega=omega):
             traj = rollout.rollout(env, actor, x0, centre, omega, params)
-            return jax.vmap(lambda x, u: jnp.min(
-                robust.worst_case_values(env, x, u, centre, kappa, rho)))(
-                    traj.states[:-1], traj.actions)
+            return jax.vmap(lambda x, u: _value_and_tolerance(env, x, u, centre, kappa, rho))(
+                traj.states[:-1], traj.actions)
 
-        values = np.asarray(jax.jit(jax.vmap(one))(x0s))
-        bad = values < -TOL
+        values, tol = map(np.asarray, jax.jit(jax.vmap(one))(x0s))
+        bad = values < -tol
         unsafe += int(bad.sum())
         steps += bad.size
         episodes_unsafe += int(bad.any(axis=1).sum())
@@ -110,6 +111,17 @@ def exact_safety(policy: LoadedPolicy, episodes: int) -> dict:
     return {"unsafe_steps": unsafe, "steps": steps, "unsafe_share": unsafe / steps,
             "episodes_with_unsafe_step": episodes_unsafe,
             "episodes": episodes * policy.num_seeds, "min_worst_case_value": worst}
+
+
+def _value_and_tolerance(env, x, u, centre, kappa, rho):
+    """The least exact worst-case value over the barriers at (x, u), and the
+    rounding tolerance of module constant ROUNDING."""
+    A, b = rows.unmargined_rows(env, x, centre, kappa)
+    margin = rows.margin(env, x, centre, rho, kappa)
+    reach = jnp.max(jnp.maximum(jnp.abs(env.action_low), jnp.abs(env.action_high)))
+    scale = jnp.max(jnp.sum(jnp.abs(A), axis=1) * reach + jnp.abs(b) + jnp.abs(margin))
+    value = jnp.min(robust.worst_case_values(env, x, u, centre, kappa, rho))
+    return value, ROUNDING * jnp.finfo(value.dtype).eps * scale
 
 
 def _plant_metrics(env, policy_fn, omega_hat, params, x0, w):
@@ -152,7 +164,7 @@ def _figures(res: dict) -> dict:
 
 def measure(episodes: int, log=print) -> dict:
     comp = comparison()
-    rows = []
+    entries = []
     for mode in shielded_modes():
         trained = load_policy(env_dir(ENV) / mode)
         shields = {"own": trained, "linearised": behind(trained, "linearised")}
@@ -171,10 +183,10 @@ def measure(episodes: int, log=print) -> dict:
                         policy, cached, episodes)
             log(f"[{ENV}] {mode} policy behind the {shield} shield: exact worst case")
             entry["exact"] = exact_safety(policy, episodes)
-            rows.append(entry)
+            entries.append(entry)
     return {"env": ENV, "episodes_per_seed": episodes, "seeds": SEEDS,
-            "rho": configs.get(ENV).rho, "tolerance": TOL, "machine": comp.get("machine"),
-            "rows": rows}
+            "rho": configs.get(ENV).rho, "rounding_eps": ROUNDING, "machine": comp.get("machine"),
+            "rows": entries}
 
 
 def _cached(comp: dict, mode: str, shield: str, shift: str) -> dict | None:
@@ -194,18 +206,21 @@ def markdown(result: dict) -> str:
              f"{result['seeds']} seeds x {result['episodes_per_seed']} episodes: under the "
              "refined adversary, violations pooled (worst seed), how many violating episodes "
              "had the plant's gains inside the ball, and success; success without a shift; "
-             "and the share of unshifted steps whose action fails the exact worst case over "
-             "the ball.", "",
+             "and over the unshifted steps, the share whose action fails the CBF row (the "
+             "step margin included) for some gain in the ball, its exact worst case below "
+             "-64 eps of its scale, and the least worst case met.", "",
              "| policy trained with | shield | violations (worst seed) | of them, gains "
-             "inside the ball | success | success, no shift | steps not safe for the ball |",
-             "|---|---|---|---|---|---|---|"]
+             "inside the ball | success | success, no shift | steps failing the row's worst "
+             "case | its least value |",
+             "|---|---|---|---|---|---|---|---|"]
     for r in result["rows"]:
         ref, nom, ex = r["refined"], r["nominal"], r["exact"]
         by_plant = ref["violations_by_plant"]
         lines.append(f"| {r['policy']} | {r['shield']} | {ref['violation_rate']:.1%} "
                      f"({ref['worst_seed_violation_rate']:.0%}) | {by_plant['inside_ball']} of "
                      f"{by_plant['violating']} | {ref['success_rate']:.0%} | "
-                     f"{nom['success_rate']:.0%} | {ex['unsafe_share']:.2%} |")
+                     f"{nom['success_rate']:.0%} | {ex['unsafe_share']:.1%} | "
+                     f"{ex['min_worst_case_value']:.3g} |")
     return "\n".join(lines) + "\n"
 
 

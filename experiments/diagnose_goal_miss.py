@@ -22,7 +22,7 @@ import numpy as np
 
 from dsrl_jax import evaluate, load_policy, rollout
 from dsrl_jax.experiment import compare
-from experiments.common import env_argument, env_dir, write_result
+from experiments.common import ENVS, VARIANTS, env_argument, env_dir, write_result
 
 
 def _goal_metrics(env, policy_fn, omega_hat, params, x0, w):
@@ -87,7 +87,7 @@ def markdown(out: dict) -> str:
 
 
 def main(argv=None) -> None:
-    args = env_argument(__doc__, "quad", argv, episodes=32)
+    args = env_argument(__doc__, "quad", argv, choices=ENVS + VARIANTS, episodes=32)
     out = diagnose(args.env, args.episodes)
     path = write_result(f"diagnose_goal_miss_{args.env}", out)
     print(out["markdown"])

@@ -110,6 +110,12 @@ def control_robust_rows(env, x, center, kappa, rho, u_ref=None):
     The margin is taken at its own worst case over the ball, as for the
     additive rows.
     """
+    if any(r != 1 for r in env.relative_degrees) or sampled.sampled_rows(
+            env, x, center, kappa) is not None:
+        # The cube's proof and the cone's closed form need rows affine in w:
+        # the continuous relative-degree-1 rows of w entering g (and f) linearly.
+        raise ValueError(f"{env.name}: robust rows for w in the input matrix need "
+                         "continuous relative-degree-1 rows")
     margin = sampled.margin(env, x, center, rho, kappa=kappa)
     inner = env.config.robust_inner
     if inner == "cube":
@@ -126,7 +132,9 @@ def control_robust_rows(env, x, center, kappa, rho, u_ref=None):
     grad = _value_gradient(env, x, center, kappa, u_fixed)
     gnorm = jnp.linalg.norm(grad, axis=-1)
     safe = jnp.where(gnorm > 0, gnorm, 1.0)
-    worst = jax.lax.stop_gradient(center[None, :] - rho * grad / safe[:, None])
+    # The worst direction is held fixed in the derivative (Danskin): the
+    # rows still move with the centre.
+    worst = center[None, :] - rho * jax.lax.stop_gradient(grad / safe[:, None])
     rows_at = jax.vmap(lambda j, w: tuple(r[j] for r in unmargined_rows(env, x, w, kappa)))
     A, b = rows_at(jnp.arange(env.num_barriers), worst)
     return A, b - margin
