@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 # ``compare`` as experiments.common imports it, so this module follows the package's layout.
-from experiments.common import COMMITTED, ENVS, RESULTS, compare, env_dir
+from experiments.common import COMMITTED, ENVS, RESULTS, VARIANTS, compare, env_dir
 
 # The README's block: the headline table.
 START, END = "<!-- results-table:start -->", "<!-- results-table:end -->"
@@ -616,6 +616,11 @@ def doc_blocks(results) -> dict[tuple[str, str], str]:
         reach = COMMITTED / f"diagnose_robust_reach_{env}.json"
         if reach.exists():
             blocks[robust_reach_markers(env)] = robust_reach(json.loads(reach.read_text()))
+    for env in VARIANTS:  # compared on their own: their committed comparison only
+        miss, comp = COMMITTED / f"diagnose_goal_miss_{env}.json", COMMITTED / f"{env}.json"
+        if miss.exists() and comp.exists():
+            blocks[goal_miss_markers(env)] = goal_miss(json.loads(miss.read_text()),
+                                                       json.loads(comp.read_text()))
     gains = COMMITTED / "control_uncertainty_quad_gain.json"
     if gains.exists():
         blocks[CONTROL_UNCERTAINTY_MARKERS] = control_uncertainty(json.loads(gains.read_text()))
