@@ -242,3 +242,27 @@ def test_default_config_trains_every_shield():
         omega = np.asarray(metrics["omega"])
         assert np.all(np.linalg.norm(omega, axis=-1) <= RHO * (1 + 1e-5))
         assert np.all(np.isfinite(np.asarray(metrics["return"])))
+
+
+def test_cube_rows_reach_every_vertexs_minimum_with_half_the_rows():
+    """quad_gain's vertical gain is sign-fixed (dphi/dw_z = 2 (M r)_z u_z with
+    u_z > 0 on the box), so its four cube rows have the same minimum at every
+    action as the rows at all eight vertices of the cube."""
+    import itertools
+
+    env = _env()
+    assert env.sign_fixed_dims == (2,) and env.config.action_low[2] > 0
+    xs, us, centres, _ = _samples(env, 128, seed=8)
+    signs = np.array(list(itertools.product((-1.0, 1.0), repeat=3)))
+    with jax.enable_x64(True):
+        signs = jnp.asarray(signs)  # float64, as rho * s must be
+        def both(x, u, c):
+            A, b = rows.robust_rows(env, x, c, KAPPA, RHO)
+            margin = rows.margin(env, x, c, RHO, KAPPA)[0]
+            every = jax.vmap(lambda s: _row_at(env, x, u, c + RHO * s))(signs) - margin
+            return jnp.min(A @ u + b), jnp.min(every), A.shape[0]
+
+        four, eight, count = jax.jit(jax.vmap(both))(
+            *(jnp.asarray(a) for a in (xs, us, centres)))
+    assert int(count[0]) == 4
+    np.testing.assert_allclose(np.asarray(four), np.asarray(eight), rtol=1e-12, atol=1e-10)

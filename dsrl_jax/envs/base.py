@@ -182,6 +182,9 @@ class ControlAffineEnv(Env, abc.ABC):
     # A then depends on w, and the robust rows take their worst case over
     # the ball through the action (``dsrl_jax.rows.robust``).
     control_uncertain: bool = False
+    # Components of w whose rows' w-gradient keeps one sign over the action box
+    # at every state (``rows.robust.cube_vertices`` enumerates one face of them).
+    sign_fixed_dims: tuple[int, ...] = ()
 
     def __init__(self, config: EnvConfig):
         if not isinstance(config, self.config_cls):

@@ -222,6 +222,8 @@ class QuadGain(Quad):
     name = "quad_gain"
     config_cls = QuadGainConfig
     control_uncertain = True
+    # dphi/dw_z = 2 (M r)_z u_z and u_z >= action_low[2] > 0 (checked by QuadConfig).
+    sign_fixed_dims = (2,)
 
     def disturbed_dynamics(self, x, w):
         f, g = self.dynamics(x)

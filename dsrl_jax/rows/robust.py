@@ -75,14 +75,33 @@ def _ambiguity_dims(env) -> tuple[int, ...]:
     return tuple(range(env.state_size)) if dims is None else tuple(dims)
 
 
-def cube_vertices(env, center, rho) -> jax.Array:
-    """The 2^d vertices ``center + rho s``, s in {-1, 1}^d on the ambiguity
-    set's d components: the cube they span contains the ball."""
+def cube_vertices(env, x, center, kappa, rho) -> jax.Array:
+    """Per barrier, the vertices ``center + rho s`` of the cube around the
+    centre on the ambiguity set's components (the cube contains the ball)
+    that the rows' minimum over the cube can be at, shape (k, V, n).
+
+    A component in ``env.sign_fixed_dims`` is one whose row gradient
+    ``d phi_j / dw_i`` keeps one sign over the action box at every state, so
+    the minimum is on the face ``s_i = -sign``: its sign is taken from the
+    gradient at the box's midpoint, and only the other components' 2^d'
+    sign patterns are enumerated. ``quad_gain``'s vertical gain is one
+    (``dphi/dw_z = 2 (M r)_z u_z`` with ``u_z >= action_low[2] > 0``), which
+    halves its rows from eight to four.
+    """
     dims = _ambiguity_dims(env)
-    signs = np.array(list(itertools.product((-1.0, 1.0), repeat=len(dims))))
+    fixed = [i for i in dims if i in env.sign_fixed_dims]
+    free = [i for i in dims if i not in fixed]
+    signs = np.array(list(itertools.product((-1.0, 1.0), repeat=len(free))))
     steps = np.zeros((len(signs), env.state_size))
-    steps[:, dims] = signs
-    return center[None, :] + rho * jnp.asarray(steps, center.dtype)
+    steps[:, free] = signs
+    steps = jnp.broadcast_to(jnp.asarray(steps, center.dtype),
+                             (env.num_barriers,) + steps.shape)
+    if fixed:
+        mid = 0.5 * (env.action_low + env.action_high).astype(center.dtype)
+        grad = jax.lax.stop_gradient(_value_gradient(env, x, center, kappa, mid))
+        face = jnp.where(grad[:, fixed] > 0, -1.0, 1.0).astype(center.dtype)  # (k, |fixed|)
+        steps = steps.at[:, :, jnp.asarray(fixed)].set(face[:, None, :])
+    return center[None, None, :] + rho * steps
 
 
 def control_robust_rows(env, x, center, kappa, rho, u_ref=None):
@@ -96,11 +115,12 @@ def control_robust_rows(env, x, center, kappa, rho, u_ref=None):
     of the QP (``worst_case_values`` evaluates it at a given u).
     ``env.config.robust_inner`` picks the rows that stand in for it:
 
-    - ``cube``: the rows at the 2^d vertices of the cube of half-width rho
+    - ``cube``: the rows at the vertices of the cube of half-width rho
       (``cube_vertices``). An affine function's minimum over the cube is at a
       vertex and the cube contains the ball, so the rows hold for every w in
       the ball: a proof, at most sqrt(d) times more cautious than the cone
-      (``||g||_1 <= sqrt(d) ||g||``). 2^d rows per barrier.
+      (``||g||_1 <= sqrt(d) ||g||``). 2^d rows per barrier, halved for each
+      component of ``env.sign_fixed_dims``.
     - ``linearised``: per barrier, the row at the worst w for the proposal,
       ``w_j = c - rho g_j / ||g_j||`` with g_j the gradient at ``u_ref``
       (held fixed in the derivative, as an active set is). It is the cone's
@@ -119,13 +139,19 @@ def control_robust_rows(env, x, center, kappa, rho, u_ref=None):
     margin = sampled.margin(env, x, center, rho, kappa=kappa)
     inner = env.config.robust_inner
     if inner == "cube":
-        vertices = cube_vertices(env, center, rho)
-        count = vertices.shape[0] * env.num_barriers
+        vertices = cube_vertices(env, x, center, kappa, rho)  # (k, V, n)
+        count = vertices.shape[0] * vertices.shape[1]
         if count > qp.MAX_ROWS:
             raise ValueError(f"robust_inner 'cube' needs {count} rows (2^d per barrier), more "
                              f"than the QP's {qp.MAX_ROWS}; restrict env.ambiguity_dims")
-        A, b = jax.vmap(lambda w: unmargined_rows(env, x, w, kappa))(vertices)
-        return A.reshape(count, -1), (b - margin[None, :]).reshape(count)
+
+        def row(j, w):
+            A, b = unmargined_rows(env, x, w, kappa)
+            return A[j], b[j] - margin[j]
+
+        js = jnp.arange(env.num_barriers)
+        A, b = jax.vmap(lambda j, ws: jax.vmap(lambda w: row(j, w))(ws))(js, vertices)
+        return A.reshape(count, -1), b.reshape(count)
     if u_ref is None:
         raise ValueError("robust_inner 'linearised' needs the policy's proposal u_ref")
     u_fixed = jax.lax.stop_gradient(u_ref)
