@@ -190,10 +190,11 @@ class QuadGainConfig(QuadConfig):
 
     Attributes:
         robust_inner: how the ``robust`` shield takes the rows' worst case
-            over the ball. ``"cube"``: the rows at the 2^d vertices of the cube
-            of half-width rho around the centre (d the ambiguity set's size),
-            which contains the ball; the rows are affine in w, so a satisfied
-            set of them is a proof for every w in the ball. ``"linearised"``:
+            over the ball. ``"cube"``: the rows at the vertices of the cube of
+            half-width rho around the centre, which contains the ball (four:
+            the vertical gain's face is fixed, ``rows.robust.cube_vertices``);
+            the rows are affine in w, so a satisfied set of them is a proof for
+            every w in the ball. ``"linearised"``:
             one row per barrier at the worst w for the policy's proposal (the
             per-state linearisation; no proof for the corrected action).
     """

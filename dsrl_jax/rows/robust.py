@@ -142,8 +142,8 @@ def control_robust_rows(env, x, center, kappa, rho, u_ref=None):
         vertices = cube_vertices(env, x, center, kappa, rho)  # (k, V, n)
         count = vertices.shape[0] * vertices.shape[1]
         if count > qp.MAX_ROWS:
-            raise ValueError(f"robust_inner 'cube' needs {count} rows (2^d per barrier), more "
-                             f"than the QP's {qp.MAX_ROWS}; restrict env.ambiguity_dims")
+            raise ValueError(f"robust_inner 'cube' needs {count} rows (up to 2^d per barrier), "
+                             f"more than the QP's {qp.MAX_ROWS}; restrict env.ambiguity_dims")
 
         def row(j, w):
             A, b = unmargined_rows(env, x, w, kappa)
