@@ -80,29 +80,30 @@ def comparison(seeds: int = SEEDS) -> dict:
 
 def behind(policy: LoadedPolicy, inner: str) -> LoadedPolicy:
     """``policy``'s actors behind the robust shield with ``inner`` rows, built
-    around the prior's gains."""
-    centre = policy.env.disturbance_mean
-    return policy.with_shield("robust", jnp.tile(centre[None], (policy.num_seeds, 1)),
-                              **{"env.robust_inner": inner})
+    around the prior's gains (``LoadedPolicy.with_shield``'s default omega for
+    robust)."""
+    return policy.with_shield("robust", **{"env.robust_inner": inner})
 
 
 def exact_safety(policy: LoadedPolicy, episodes: int) -> dict:
-    """On unshifted episodes (prior-mean gains, the evaluation's starts), how
-    many executed actions fail the exact worst case over the ball."""
+    """On episodes with the prior-mean gains from starts drawn with the
+    evaluation's key, how many executed actions fail the exact worst case
+    over the ball."""
     env, params = policy.env, policy.shield_params
     centre, rho, kappa = env.disturbance_mean, env.config.rho, env.config.kappa
     keys = jax.random.split(evaluate.eval_key(), episodes)
     x0s = jax.vmap(env.sample_initial_state)(keys)
+
+    def one(actor_params, omega, x0):
+        traj = rollout.rollout(env, policy.make_actor(actor_params), x0, centre, omega, params)
+        return jax.vmap(lambda x, u: _value_and_tolerance(env, x, u, centre, kappa, rho))(
+            traj.states[:-1], traj.actions)
+
+    # One program for every seed: the seed's actor and omega are its arguments.
+    run = jax.jit(jax.vmap(one, in_axes=(None, None, 0)))
     unsafe, steps, episodes_unsafe, worst = 0, 0, 0, np.inf
     for seed in range(policy.num_seeds):
-        actor, omega = policy.actor(seed), policy.omega[seed]
-
-        def one(x0, actor=actor, omega=omega):
-            traj = rollout.rollout(env, actor, x0, centre, omega, params)
-            return jax.vmap(lambda x, u: _value_and_tolerance(env, x, u, centre, kappa, rho))(
-                traj.states[:-1], traj.actions)
-
-        values, tol = map(np.asarray, jax.jit(jax.vmap(one))(x0s))
+        values, tol = map(np.asarray, run(policy.seed_params(seed), policy.omega[seed], x0s))
         bad = values < -tol
         unsafe += int(bad.sum())
         steps += bad.size

@@ -1,9 +1,9 @@
 """A disturbance that enters the input matrix: ``quad_gain`` (uncertain thrust
 gains), its rows, the robust rows' worst case through the action, and the shield.
 
-Oracles are closed forms of this env (the velocity is constant over a step, so
-the step and the rows are written out by hand here) and brute force over the
-ball; no library code is reused to check itself.
+The oracles are closed forms of this env written out here (the velocity is
+constant over a step, so the step, the row and its worst gains have them) and
+the rows evaluated at points of the ball.
 """
 import math
 

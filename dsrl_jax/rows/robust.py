@@ -130,8 +130,7 @@ def control_robust_rows(env, x, center, kappa, rho, u_ref=None):
     The margin is taken at its own worst case over the ball, as for the
     additive rows.
     """
-    if any(r != 1 for r in env.relative_degrees) or sampled.sampled_rows(
-            env, x, center, kappa) is not None:
+    if any(r != 1 for r in env.relative_degrees) or sampled.has_rows(env):
         # The cube's proof and the cone's closed form need rows affine in w:
         # the continuous relative-degree-1 rows of w entering g (and f) linearly.
         raise ValueError(f"{env.name}: robust rows for w in the input matrix need "
@@ -154,8 +153,7 @@ def control_robust_rows(env, x, center, kappa, rho, u_ref=None):
         return A.reshape(count, -1), b.reshape(count)
     if u_ref is None:
         raise ValueError("robust_inner 'linearised' needs the policy's proposal u_ref")
-    u_fixed = jax.lax.stop_gradient(u_ref)
-    grad = _value_gradient(env, x, center, kappa, u_fixed)
+    grad = _value_gradient(env, x, center, kappa, u_ref)
     gnorm = jnp.linalg.norm(grad, axis=-1)
     safe = jnp.where(gnorm > 0, gnorm, 1.0)
     # The worst direction is held fixed in the derivative (Danskin): the

@@ -54,6 +54,11 @@ def _enabled(env) -> bool:
     return bool(getattr(env.config, "discrete_time_margin", False))
 
 
+def has_rows(env) -> bool:
+    """Whether ``sampled_rows`` gives ``env`` rows of its own (else None)."""
+    return _REGISTRY.get(env.name, SampledData()).rows is not None and _enabled(env)
+
+
 def sampled_rows(env, x, omega, kappa):
     """Rows ``(A, b)`` of the sampled plant, or None (use the continuous rows)."""
     fn = _REGISTRY.get(env.name, SampledData()).rows
