@@ -171,7 +171,7 @@ def test_older_schemas_migrate_to_what_their_fields_meant():
     schema-3 one as the plain mean; a schema-4 one trained on the prior alone."""
     from dsrl_jax.experiment import compare
 
-    now = compare.same_form(configs.get("quad"))
+    now = compare.same_form(configs.get("quad").override(**{"env.cone_nappes": 2}))
     v4 = {k: v for k, v in now.items() if k != "train_shift"} | {"schema": 4}
     assert compare.saved_form(v4) == now  # trained on the prior alone
     v3 = {k: v for k, v in v4.items() if k != "omega_cvar"} | {"schema": 3}

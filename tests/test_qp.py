@@ -175,10 +175,15 @@ def test_float32_matches_float64(k, m):
     (2, 3, 203, True, 4000)])
 def test_float32_infeasible_matches_float64(k, m, seed, degenerate, n):
     """The float32 least-violation action: its violation is minimal to float32
-    accuracy on every instance, and it is the float64 tie-break point on
-    nearly all. The tie-break set is a thin face whose position can hinge on
-    a near-zero coefficient (du/ds* ~ 1/a_ij), so a few instances move by
-    more than 1e-4 while their violation stays minimal."""
+    accuracy on every instance, and it answers the tie-break (the nearest
+    point to u_ref among those) as the float64 one does. The tie-break set is
+    a thin face whose position can hinge on a near-zero coefficient
+    (du/ds* ~ 1/a_ij), so the point itself is ill-conditioned and some
+    instances move by more than 1e-4 along the face while their violation
+    stays minimal (how many follows the vector extension and XLA's flags);
+    its distance to u_ref is not: the
+    float32 answer is no farther from u_ref than the float64 tie-break point
+    beyond the certificate's tolerance, CERT_EPS eps of the data scale."""
     rng = np.random.default_rng(seed)
     data = [x.astype(np.float32) for x in make_instances(rng, n, k, m, degenerate=degenerate)]
     d64 = [x.astype(np.float64) for x in data]
@@ -204,8 +209,11 @@ def test_float32_infeasible_matches_float64(k, m, seed, degenerate, n):
     # tuned this test, 2.0e-5 for (k, m) = (3, 6) on an AVX2 host (float32
     # rounding follows the vector extension); 5e-5 is about 400 float32 eps.
     assert np.quantile(slack_err / (1 + s64[infeas].max(axis=1)), 0.99) <= 5e-5
+    u_ref = d64[0]
+    farther = (np.linalg.norm(u32 - u_ref, axis=1) - np.linalg.norm(u64 - u_ref, axis=1))[infeas]
+    scale = np.max(np.abs(np.concatenate([u_ref, d64[3], d64[4]], axis=1)), axis=1)[infeas]
+    assert np.all(farther <= qp.CERT_EPS * np.finfo(np.float32).eps * scale)
     err = np.abs(u32 - u64).max(axis=1)[infeas]
-    assert np.mean(err <= 1e-4) >= 0.99
     if degenerate:
         assert err.max() <= 5e-4
 

@@ -22,8 +22,9 @@ def _states(rng, count, cot, z_low=-0.5, z_high=4.0):
 
 
 def test_one_nappe_is_the_cone_above_the_apex_and_unsafe_below_it():
-    two = envs.make("quad")
-    one = envs.make("quad", cone_nappes=1)
+    two = envs.make("quad", cone_nappes=2)
+    one = envs.make("quad")
+    assert one.config.cone_nappes == 1  # the default: the ground below the apex is unsafe
     rng = np.random.default_rng(0)
     xs = jnp.asarray(_states(rng, 2000, 1.0), jnp.float32)
     h1 = np.asarray(jax.vmap(one.barriers)(xs))[:, 0]
@@ -40,13 +41,13 @@ def test_one_nappe_is_the_cone_above_the_apex_and_unsafe_below_it():
 
 def test_a_schema_2_quad_config_loads_as_the_double_cone_it_was_trained_with():
     """Schema 2 predates cone_nappes, when every quad barrier was the double
-    cone: it migrates to cone_nappes = 2 and matches today's default, so
-    stored runs keep loading and cached comparisons stay current."""
+    cone: it migrates to cone_nappes = 2, so stored runs keep loading as what
+    they were trained with (and a double-cone quad config equals it)."""
     from dsrl_jax import configs
     from dsrl_jax.experiment import compare
 
     for name in ("quad", "quad2"):
-        now = compare.same_form(configs.get(name))
+        now = compare.same_form(configs.get(name).override(**{"env.cone_nappes": 2}))
         old = {**now, "schema": 2,
                "env_config": {k: v for k, v in now["env_config"].items() if k != "cone_nappes"}}
         assert compare.saved_form(old) == now

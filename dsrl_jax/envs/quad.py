@@ -65,14 +65,14 @@ class QuadConfig(EnvConfig):
             ``dsrl_jax.rows.sampled``), so the zero-order-hold plant
             keeps ``h >= 0`` and not only its continuous-time model. False
             gives the paper's continuous-time row.
-        cone_nappes: 2 is the paper's barrier ``r^T M_gs r``, a double cone:
-            below the apex its mirrored lower nappe has ``h >= 0`` again, so
-            a drone that slips past the apex falls unbraked and counts as
-            safe. 1 keeps the upper nappe only,
+        cone_nappes: 1 (the default) keeps the cone's upper nappe only,
             ``h = z_r |z_r| - cot^2(delta) ||r_xy||^2`` (r relative to the
-            apex): the same sign above the apex, negative everywhere below
-            it, continuously differentiable, still one row (first-order
-            ``quad`` only).
+            apex): the paper's sign above the apex, negative everywhere below
+            it (below the landing site is below the ground), continuously
+            differentiable, still one row (first-order ``quad`` only). 2 is
+            the paper's barrier ``r^T M_gs r``, a double cone: below the apex
+            its mirrored lower nappe has ``h >= 0`` again, so a drone that
+            slips past the apex falls unbraked and counts as safe.
     """
 
     cone_half_angle: float = math.pi / 4
@@ -82,7 +82,7 @@ class QuadConfig(EnvConfig):
     distance_weight: float = 0.1
     distance_power: float = 2.0
     discrete_time_margin: bool = True
-    cone_nappes: int = 2
+    cone_nappes: int = 1
     start: tuple[float, ...] = (5.0, 0.0, 6.0)
     start_spread: tuple[float, ...] = (0.2, 0.2, 0.2)
     goal_tolerance: float = 0.3
@@ -223,7 +223,8 @@ class QuadGain(Quad):
     name = "quad_gain"
     config_cls = QuadGainConfig
     control_uncertain = True
-    # dphi/dw_z = 2 (M r)_z u_z and u_z >= action_low[2] > 0 (checked by QuadConfig).
+    # dphi/dw_z = (dh/dz) u_z: dh/dz is fixed by the state and u_z >= action_low[2] > 0
+    # (checked by QuadConfig).
     sign_fixed_dims = (2,)
 
     def disturbed_dynamics(self, x, w):
@@ -264,6 +265,9 @@ class Quad2Config(QuadConfig):
     kappa: float | tuple[float, float] = (1.0, 1.0)
     velocity_weight: float = 0.05
     lateral_lookahead: float = 0.5
+    # The paper's double cone: the sampled-data HOCBF rows (rows.sampled) are
+    # derived for the quadratic r^T M r.
+    cone_nappes: int = 2
     state_size: int = dataclasses.field(default=6, init=False, repr=False)
     action_size: int = dataclasses.field(default=3, init=False, repr=False)
 

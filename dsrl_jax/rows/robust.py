@@ -85,7 +85,8 @@ def cube_vertices(env, x, center, kappa, rho) -> jax.Array:
     the minimum is on the face ``s_i = -sign``: its sign is taken from the
     gradient at the box's midpoint, and only the other components' 2^d'
     sign patterns are enumerated. ``quad_gain``'s vertical gain is one
-    (``dphi/dw_z = 2 (M r)_z u_z`` with ``u_z >= action_low[2] > 0``), which
+    (``dphi/dw_z = (dh/dz) u_z``, ``dh/dz`` fixed by the state and
+    ``u_z >= action_low[2] > 0``), which
     halves its rows from eight to four.
     """
     dims = _ambiguity_dims(env)
