@@ -181,9 +181,9 @@ def test_float32_infeasible_matches_float64(k, m, seed, degenerate, n):
     (du/ds* ~ 1/a_ij), so the point itself is ill-conditioned and some
     instances move by more than 1e-4 along the face while their violation
     stays minimal (how many follows the vector extension and XLA's flags);
-    its distance to u_ref is not: the
-    float32 answer is no farther from u_ref than the float64 tie-break point
-    beyond the certificate's tolerance, CERT_EPS eps of the data scale."""
+    its distance to u_ref is not: the float32 answer is no farther from
+    u_ref than the float64 tie-break point beyond the certificate's
+    tolerance, CERT_EPS eps of the data scale."""
     rng = np.random.default_rng(seed)
     data = [x.astype(np.float32) for x in make_instances(rng, n, k, m, degenerate=degenerate)]
     d64 = [x.astype(np.float64) for x in data]
@@ -213,9 +213,8 @@ def test_float32_infeasible_matches_float64(k, m, seed, degenerate, n):
     farther = (np.linalg.norm(u32 - u_ref, axis=1) - np.linalg.norm(u64 - u_ref, axis=1))[infeas]
     scale = np.max(np.abs(np.concatenate([u_ref, d64[3], d64[4]], axis=1)), axis=1)[infeas]
     assert np.all(farther <= qp.CERT_EPS * np.finfo(np.float32).eps * scale)
-    err = np.abs(u32 - u64).max(axis=1)[infeas]
     if degenerate:
-        assert err.max() <= 5e-4
+        assert np.abs(u32 - u64).max(axis=1)[infeas].max() <= 5e-4
 
 
 def test_zero_box_with_large_offsets_float32():
