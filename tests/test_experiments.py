@@ -206,13 +206,15 @@ def test_readme_table_and_results_page_match_the_committed_comparisons():
 
 def test_quad2_lookahead_removes_the_input_limit_infeasibility():
     """The claim behind quad2's default: aggressive controllers drive the plain
-    sampled-data row infeasible (and across h = 0); with the 0.5 s lateral
-    lookahead no QP is infeasible and nothing crosses."""
+    sampled-data row infeasible (and then across h = 0: an infeasible row is
+    the only way through a satisfied HOCBF); with the 0.5 s lateral lookahead
+    no QP is infeasible and nothing crosses."""
     from experiments.quad2_feasibility import stress
 
     plain = stress((1.0, 1.0), episodes=64, apex_depth=0.5, lookahead=0.0)
     ahead = stress((1.0, 1.0), episodes=64, apex_depth=0.5, lookahead=0.5)
-    assert plain["infeasible_episodes"] > 0.2 and plain["violating_episodes"] > 0.1
+    assert plain["infeasible_episodes"] > 0 and plain["violating_episodes"] > 0
+    assert plain["violating_episodes"] <= plain["infeasible_episodes"]
     assert ahead["infeasible_episodes"] == 0.0 and ahead["violating_episodes"] == 0.0
     assert ahead["worst_h"] > 0
 

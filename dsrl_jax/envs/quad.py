@@ -69,7 +69,7 @@ class QuadConfig(EnvConfig):
             ``h = z_r |z_r| - cot^2(delta) ||r_xy||^2`` (r relative to the
             apex): the paper's sign above the apex, negative everywhere below
             it (below the landing site is below the ground), continuously
-            differentiable, still one row (first-order ``quad`` only). 2 is
+            differentiable, still one row. 2 is
             the paper's barrier ``r^T M_gs r``, a double cone: below the apex
             its mirrored lower nappe has ``h >= 0`` again, so a drone that
             slips past the apex falls unbraked and counts as safe.
@@ -265,19 +265,12 @@ class Quad2Config(QuadConfig):
     kappa: float | tuple[float, float] = (1.0, 1.0)
     velocity_weight: float = 0.05
     lateral_lookahead: float = 0.5
-    # The paper's double cone: the sampled-data HOCBF rows (rows.sampled) are
-    # derived for the quadratic r^T M r.
-    cone_nappes: int = 2
     state_size: int = dataclasses.field(default=6, init=False, repr=False)
     action_size: int = dataclasses.field(default=3, init=False, repr=False)
 
 
     def __post_init__(self):
         super().__post_init__()
-        if self.cone_nappes != 2:
-            # Its sampled-data HOCBF rows (rows.sampled) are derived for r^T M r.
-            raise ValueError("quad2 supports only cone_nappes = 2 (the sampled-data rows "
-                             "are written for the double cone)")
         if not self.lateral_lookahead >= 0:
             raise ValueError(f"lateral_lookahead must be >= 0, got {self.lateral_lookahead}")
 

@@ -164,14 +164,23 @@ def _quad_gain_margin(env, x, omega, rho, kappa):
 # The intermediate barrier is the coasting one,
 #   psi(x) = [h(r + dt d) - (1 - k1 dt) h(r)] / dt,
 # tightened to  psi~ = psi - dt R ||M (r + dt d)|| - c  with R >= ||a||
-# over the box and c = dt^3 cot^2 A_xy / 4: then psi~(x) >= 0 implies
-# h(r+) >= (1 - k1 dt) h(r) for every admissible a. The row asks
-# psi~(x+) >= (1 - k2 dt) psi~(x); it is linear in a up to terms in
-# a^T M a and ||M a|| that the margin bounds. Both steps are exact
-# inequalities, so a satisfied row with the true w keeps h >= 0.
+# over the box and c = dt^3 (cot^2 A_xy + A_z) / 4: then psi~(x) >= 0
+# implies h(r+) >= (1 - k1 dt) h(r) for every admissible a. The row asks
+# psi~(x+) >= (1 - k2 dt) psi~(x); it is linear in a up to second-order
+# terms in a and the change of ||M p||, which the margin bounds. Both steps
+# are exact inequalities, so a satisfied row with the true w keeps h >= 0.
+#
+# h = f(z) - cot^2 ||r_xy||^2 with f(z) = z^2 (the paper's double cone,
+# ``cone_nappes = 2``) or f(z) = z|z| (its upper nappe). The lateral part is
+# quadratic either way. z|z|'s derivative 2|z| is 2-Lipschitz and has the
+# norm of M r's vertical component, so the double cone's first-order terms
+# carry over with |z| for z, and its second-order term is within +-eps^2 of
+# the double cone's +eps^2 (exactly +eps^2 while the step stays above the
+# apex): c adds A_z (a bound on a_z^2), and the row's margin adds the
+# vertical second-order terms where the step can reach the apex.
 def _quad2_accel_reach(env, omega, rho):
-    """(R, A_xy): bounds on ||a|| and ||a_xy||^2 over the action box for every
-    disturbance within ``rho`` of ``omega``."""
+    """(R, A_xy, A_z): bounds on ||a||, ||a_xy||^2 and a_z^2 over the action box
+    for every disturbance within ``rho`` of ``omega``."""
     c = env.config
     offset = omega[3:6] + _gravity(env, omega.dtype)  # a = u + offset
     lo = jnp.asarray(c.action_low, omega.dtype) + offset
@@ -179,7 +188,8 @@ def _quad2_accel_reach(env, omega, rho):
     reach = jnp.maximum(jnp.abs(lo), jnp.abs(hi))
     accel = jnp.linalg.norm(reach) + rho
     lateral = (jnp.linalg.norm(reach[:2]) + rho) ** 2
-    return accel, lateral
+    vertical = (reach[2] + rho) ** 2
+    return accel, lateral, vertical
 
 
 def _quad2_terms(env, x, omega):
@@ -190,25 +200,69 @@ def _quad2_terms(env, x, omega):
     return r, d, m_gs
 
 
+def _nappe_slope(z0, z1):
+    """``(f(z1) - f(z0)) / (z1 - z0)`` for f(z) = z|z|, without cancellation:
+    ``|z0| + |z1|`` for equal signs, ``(z0^2 + z1^2) / (|z0| + |z1|)`` across
+    the apex (continuous where the two meet, at z0 = 0 or z1 = 0)."""
+    same = z0 * z1 >= 0
+    total = jnp.abs(z0) + jnp.abs(z1)
+    return jnp.where(same, total, (z0**2 + z1**2) / jnp.where(same, 1.0, total))
+
+
+def _quad2_vertical(env, z, rate, k1, k2):
+    """The vertical part of the sampled row: ``(b_z, coeff_z)`` of
+    ``[psi(x+) - (1 - k2 dt) psi(x)] / dt`` with a = 0 and its a_z coefficient.
+
+    With z_j = z + j dt d_z and f_j = f(z_j) the a-free part is
+    ``(f_2 - 2 f_1 + f_0) / dt^2 + (k1 + k2) (f_1 - f_0) / dt + k1 k2 f_0``,
+    and the a_z coefficient ``((k1 dt - 1) f'(z_1) + 3 f'(z_2)) / 2``. Both are
+    written without differences of f (float32 would lose about
+    eps f / dt^2 to cancellation).
+    """
+    tau = env.config.dt
+    if env.config.cone_nappes == 2:  # f = z^2
+        b = k1 * k2 * z**2 + 2.0 * (k1 + k2) * z * rate + (2.0 + (k1 + k2) * tau) * rate**2
+        return b, (2.0 + k1 * tau) * z + (5.0 + k1 * tau) * tau * rate
+    z1, z2 = z + tau * rate, z + 2.0 * tau * rate
+    slope_01, slope_12 = _nappe_slope(z, z1), _nappe_slope(z1, z2)
+    # z1 is the midpoint: one sign for all three iff z and z2 share it, and
+    # then the second difference is +-2 d_z^2 exactly.
+    sign = jnp.where(z + z2 >= 0, 1.0, -1.0).astype(z.dtype)
+    second = jnp.where(z * z2 >= 0, 2.0 * sign * rate**2, rate * (slope_12 - slope_01) / tau)
+    b = second + (k1 + k2) * rate * slope_01 + k1 * k2 * z * jnp.abs(z)
+    return b, (k1 * tau - 1.0) * jnp.abs(z1) + 3.0 * jnp.abs(z2)
+
+
 def _quad2_rows(env, x, omega, kappa):
     c = env.config
     k1, k2 = split_kappa(kappa)
     tau = c.dt
-    r, d, m_gs = _quad2_terms(env, x, omega)
-    h, r_m_d, d_m_d = r @ m_gs @ r, r @ m_gs @ d, d @ m_gs @ d
-    # [psi(x+) - (1 - k2 dt) psi(x)] / dt with h quadratic, expanded by hand:
-    # forming h(r + 2 dt d) - 2 h(r + dt d) + h(r) in float32 and dividing by
-    # dt^2 would lose about eps |h| / dt^2 to cancellation.
-    coeff = m_gs @ ((2.0 + k1 * tau) * r + (5.0 + k1 * tau) * tau * d)
+    cot2 = _cot2(env)
+    r, d, _ = _quad2_terms(env, x, omega)
+    r_xy, d_xy = r[:2], d[:2]
+    # [psi(x+) - (1 - k2 dt) psi(x)] / dt, expanded by hand: forming
+    # h(r + 2 dt d) - 2 h(r + dt d) + h(r) in float32 and dividing by dt^2
+    # would lose about eps |h| / dt^2 to cancellation. Lateral part of h:
+    # -cot^2 ||r_xy||^2.
+    b_xy = -cot2 * (k1 * k2 * (r_xy @ r_xy) + 2.0 * (k1 + k2) * (r_xy @ d_xy)
+                    + (2.0 + (k1 + k2) * tau) * (d_xy @ d_xy))
+    coeff_xy = -cot2 * ((2.0 + k1 * tau) * r_xy + (5.0 + k1 * tau) * tau * d_xy)
+    b_z, coeff_z = _quad2_vertical(env, r[2], d[2], k1, k2)
     # The lookahead term -L cot^2 ||d_xy||^2 of psi~: its change over the step
     # is linear in a (lateral braking) up to L cot^2 dt ||a_xy||^2.
-    braking = c.lateral_lookahead * _cot2(env)
-    d_xy = d.at[2].set(0.0)
-    coeff = coeff - 2.0 * braking * d_xy
+    braking = c.lateral_lookahead * cot2
+    coeff = jnp.concatenate([coeff_xy - 2.0 * braking * d_xy, coeff_z[None]])
     accel_offset = omega[3:6] + _gravity(env, x.dtype)  # a = u + offset
-    b = (k1 * k2 * h + 2.0 * (k1 + k2) * r_m_d + (2.0 + (k1 + k2) * tau) * d_m_d
-         - k2 * braking * (d_xy @ d_xy) + coeff @ accel_offset)
+    b = b_xy + b_z - k2 * braking * (d_xy @ d_xy) + coeff @ accel_offset
     return coeff[None, :], b[None]
+
+
+def _quad2_corner(env, lateral, vertical):
+    """c of psi~: the step's second-order term of h(r+) below its first-order
+    one, ``dt^3 (cot^2 A_xy [+ A_z with one nappe]) / 4``."""
+    c = env.config
+    bound = _cot2(env) * lateral + (vertical if c.cone_nappes == 1 else 0.0)
+    return c.dt**3 * bound / 4.0
 
 
 def _quad2_margin(env, x, omega, rho, kappa):
@@ -216,24 +270,30 @@ def _quad2_margin(env, x, omega, rho, kappa):
 
     ``R (||M p2|| - (1 - k2 dt) ||M p1||)`` (the tightening of psi~ at the next
     and this step, p1 = r + dt d, p2 = r + 2 dt d),
-    ``dt^2 (2 + k1 dt / 4) cot^2 A_xy`` (a^T M a >= -cot^2 ||a_xy||^2),
-    ``1.5 dt^2 ||M|| R^2`` (the step's change of ||M p1||) and ``k2 c``.
+    ``dt^2 (2 + k1 dt / 4) cot^2 A_xy`` (the lateral second-order terms),
+    ``1.5 dt^2 ||M|| R^2`` (the step's change of ||M p1||) and ``k2 c``; with
+    one nappe, ``dt^2 (2.5 - k1 dt / 4) A_z`` where the step from p2 can reach
+    the apex (``p2_z < 1.5 dt^2 sqrt(A_z)``): z|z|'s second-order term is
+    then only known to within +-eps^2. Above it the vertical terms add
+    ``dt^2 (2 + k1 dt / 4) a_z^2 >= 0``, as for the double cone.
     """
     c = env.config
     k1, k2 = split_kappa(kappa)
     tau = c.dt
     r, d, m_gs = _quad2_terms(env, x, omega)
-    accel, lateral = _quad2_accel_reach(env, omega, rho)
+    accel, lateral, vertical = _quad2_accel_reach(env, omega, rho)
     cot2 = _cot2(env)
     m_norm = max(cot2, 1.0)
     p1, p2 = r + tau * d, r + 2.0 * tau * d
-    corner = tau**3 * cot2 * lateral / 4.0
     out = (accel * (distance_term(m_gs @ p2, 1.0) - (1.0 - k2 * tau)
                     * distance_term(m_gs @ p1, 1.0))
            + tau**2 * (2.0 + k1 * tau / 4.0) * cot2 * lateral
            + 1.5 * tau**2 * m_norm * accel**2
-           + k2 * corner
+           + k2 * _quad2_corner(env, lateral, vertical)
            + c.lateral_lookahead * cot2 * tau * lateral)
+    if c.cone_nappes == 1:
+        near_apex = p2[2] < 1.5 * tau**2 * jnp.sqrt(vertical)
+        out = out + jnp.where(near_apex, tau**2 * (2.5 - k1 * tau / 4.0) * vertical, 0.0)
     return out[None]
 
 
@@ -242,11 +302,17 @@ def _quad2_barrier(env, x, omega, rho, kappa):
     k1, _ = split_kappa(kappa)
     tau = c.dt
     r, d, m_gs = _quad2_terms(env, x, omega)
-    accel, lateral = _quad2_accel_reach(env, omega, rho)
+    accel, lateral, vertical = _quad2_accel_reach(env, omega, rho)
     cot2 = _cot2(env)
-    psi = k1 * (r @ m_gs @ r) + 2.0 * (r @ m_gs @ d) + tau * (d @ m_gs @ d)
+    # psi = k1 h(r) + [h(r + dt d) - h(r)] / dt, lateral and vertical parts.
+    r_xy, d_xy = r[:2], d[:2]
+    psi = -cot2 * (k1 * (r_xy @ r_xy) + 2.0 * (r_xy @ d_xy) + tau * (d_xy @ d_xy))
+    if c.cone_nappes == 1:
+        psi = psi + k1 * r[2] * jnp.abs(r[2]) + d[2] * _nappe_slope(r[2], r[2] + tau * d[2])
+    else:
+        psi = psi + k1 * r[2] ** 2 + 2.0 * r[2] * d[2] + tau * d[2] ** 2
     return (psi - tau * accel * distance_term(m_gs @ (r + tau * d), 1.0)
-            - tau**3 * cot2 * lateral / 4.0
+            - _quad2_corner(env, lateral, vertical)
             - c.lateral_lookahead * cot2 * (d[0] ** 2 + d[1] ** 2))
 
 
