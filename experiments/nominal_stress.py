@@ -98,6 +98,8 @@ def stress(name: str, episodes: int, seed: int = 0, **env_overrides) -> dict:
     keys = jax.random.split(jax.random.PRNGKey(seed), episodes)
     out = {"env": name, "episodes": episodes, "env_overrides": env_overrides,
            "prior_std": list(env.config.disturbance_std)}
+    if hasattr(env.config, "cone_nappes"):  # which glide-slope barrier it flew against
+        out["cone_nappes"] = env.config.cone_nappes
     for label, from_prior in (("no_mismatch", False), ("prior_draws", True)):
         h_min, infeasible, depth = (np.asarray(v) for v in jax.jit(jax.vmap(
             episode, in_axes=(0, None)))(keys, from_prior))

@@ -100,7 +100,8 @@ def main(argv=None) -> None:
             results.append(out)
             print(f"{k1:5.2f} {k2:5.2f} {lookahead:5.2f} {out['infeasible_episodes']:11.3f} "
                   f"{out['violating_episodes']:9.3f} {out['worst_h']:8.3f}", flush=True)
-    payload = {"apex_depth": args.apex_depth, "results": results}
+    payload = {"apex_depth": args.apex_depth,
+               "cone_nappes": envs.make("quad2").config.cone_nappes, "results": results}
     write_result("quad2_feasibility", payload)
 
 
