@@ -258,6 +258,7 @@ def test_unknown_field():
         ("dubins1", {"action_low": (1.0, 1.0, 1.0)}, "action_low"),
         ("dubins1", {"start": (0.0, 0.0)}, "start must have length 3"),
         ("quad2", {"kappa": -1.0}, "kappa"),
+        ("quad2", {"kappa": (30.0, 1.0)}, "kappa \\* dt must be <= 1"),
         ("dubins2", {"step_penalty_until_goal": "false"}, "must be True or False"),
         ("quad2", {"discrete_time_margin": 1}, "must be True or False"),
     ],

@@ -271,6 +271,12 @@ class Quad2Config(QuadConfig):
 
     def __post_init__(self):
         super().__post_init__()
+        kappas = self.kappa if isinstance(self.kappa, tuple) else (self.kappa,)
+        if self.discrete_time_margin and max(kappas) * self.dt > 1:
+            # The sampled-data rows prove h(x+) >= (1 - k dt) h(x): a bound, and
+            # the margin's worst case, only for k dt <= 1 (docs/method.md).
+            raise ValueError(f"kappa * dt must be <= 1 for the sampled-data rows, got "
+                             f"kappa {self.kappa} with dt {self.dt}")
         if not self.lateral_lookahead >= 0:
             raise ValueError(f"lateral_lookahead must be >= 0, got {self.lateral_lookahead}")
 

@@ -274,8 +274,10 @@ def _quad2_margin(env, x, omega, rho, kappa):
     ``1.5 dt^2 ||M|| R^2`` (the step's change of ||M p1||) and ``k2 c``; with
     one nappe, ``dt^2 (2.5 - k1 dt / 4) A_z`` where the step from p2 can reach
     the apex (``p2_z < 1.5 dt^2 sqrt(A_z)``): z|z|'s second-order term is
-    then only known to within +-eps^2. Above it the vertical terms add
-    ``dt^2 (2 + k1 dt / 4) a_z^2 >= 0``, as for the double cone.
+    then only known to within +-eps^2. Above it the vertical terms add at
+    least ``dt^2 (2 + k1 dt / 4) a_z^2 >= 0`` (exactly that while the step
+    from p1 stays above the apex too), as for the double cone. Both need
+    k1 dt <= 1 (``Quad2Config`` refuses more).
     """
     c = env.config
     k1, k2 = split_kappa(kappa)
