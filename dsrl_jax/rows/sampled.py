@@ -200,10 +200,18 @@ def _quad2_terms(env, x, omega):
     return r, d, m_gs
 
 
-def _nappe_slope(z0, z1):
-    """``(f(z1) - f(z0)) / (z1 - z0)`` for f(z) = z|z|, without cancellation:
-    ``|z0| + |z1|`` for equal signs, ``(z0^2 + z1^2) / (|z0| + |z1|)`` across
-    the apex (continuous where the two meet, at z0 = 0 or z1 = 0)."""
+def _vertical_height(env, z):
+    """f(z): z^2 (two nappes) or z|z| (one), the vertical part of h."""
+    return z * (jnp.abs(z) if env.config.cone_nappes == 1 else z)
+
+
+def _vertical_slope(env, z0, z1):
+    """``(f(z1) - f(z0)) / (z1 - z0)`` without cancellation: ``z0 + z1`` for
+    z^2; for z|z|, ``|z0| + |z1|`` for equal signs and
+    ``(z0^2 + z1^2) / (|z0| + |z1|)`` across the apex (continuous where the two
+    meet, at z0 = 0 or z1 = 0)."""
+    if env.config.cone_nappes == 2:
+        return z0 + z1
     same = z0 * z1 >= 0
     total = jnp.abs(z0) + jnp.abs(z1)
     return jnp.where(same, total, (z0**2 + z1**2) / jnp.where(same, 1.0, total))
@@ -220,17 +228,19 @@ def _quad2_vertical(env, z, rate, k1, k2):
     eps f / dt^2 to cancellation).
     """
     tau = env.config.dt
-    if env.config.cone_nappes == 2:  # f = z^2
-        b = k1 * k2 * z**2 + 2.0 * (k1 + k2) * z * rate + (2.0 + (k1 + k2) * tau) * rate**2
-        return b, (2.0 + k1 * tau) * z + (5.0 + k1 * tau) * tau * rate
     z1, z2 = z + tau * rate, z + 2.0 * tau * rate
-    slope_01, slope_12 = _nappe_slope(z, z1), _nappe_slope(z1, z2)
+    slope_01 = _vertical_slope(env, z, z1)
     # z1 is the midpoint: one sign for all three iff z and z2 share it, and
-    # then the second difference is +-2 d_z^2 exactly.
-    sign = jnp.where(z + z2 >= 0, 1.0, -1.0).astype(z.dtype)
-    second = jnp.where(z * z2 >= 0, 2.0 * sign * rate**2, rate * (slope_12 - slope_01) / tau)
-    b = second + (k1 + k2) * rate * slope_01 + k1 * k2 * z * jnp.abs(z)
-    return b, (k1 * tau - 1.0) * jnp.abs(z1) + 3.0 * jnp.abs(z2)
+    # then the second difference is +-2 d_z^2 exactly (+ always for z^2).
+    if env.config.cone_nappes == 2:
+        second = 2.0 * rate**2
+    else:
+        sign = jnp.where(z + z2 >= 0, 1.0, -1.0).astype(z.dtype)
+        second = jnp.where(z * z2 >= 0, 2.0 * sign * rate**2,
+                           rate * (_vertical_slope(env, z1, z2) - slope_01) / tau)
+    b = second + (k1 + k2) * rate * slope_01 + k1 * k2 * _vertical_height(env, z)
+    half_derivative = jnp.abs if env.config.cone_nappes == 1 else (lambda v: v)  # f' / 2
+    return b, (k1 * tau - 1.0) * half_derivative(z1) + 3.0 * half_derivative(z2)
 
 
 def _quad2_rows(env, x, omega, kappa):
@@ -308,11 +318,9 @@ def _quad2_barrier(env, x, omega, rho, kappa):
     cot2 = _cot2(env)
     # psi = k1 h(r) + [h(r + dt d) - h(r)] / dt, lateral and vertical parts.
     r_xy, d_xy = r[:2], d[:2]
-    psi = -cot2 * (k1 * (r_xy @ r_xy) + 2.0 * (r_xy @ d_xy) + tau * (d_xy @ d_xy))
-    if c.cone_nappes == 1:
-        psi = psi + k1 * r[2] * jnp.abs(r[2]) + d[2] * _nappe_slope(r[2], r[2] + tau * d[2])
-    else:
-        psi = psi + k1 * r[2] ** 2 + 2.0 * r[2] * d[2] + tau * d[2] ** 2
+    psi = (-cot2 * (k1 * (r_xy @ r_xy) + 2.0 * (r_xy @ d_xy) + tau * (d_xy @ d_xy))
+           + k1 * _vertical_height(env, r[2])
+           + d[2] * _vertical_slope(env, r[2], r[2] + tau * d[2]))
     return (psi - tau * accel * distance_term(m_gs @ (r + tau * d), 1.0)
             - _quad2_corner(env, lateral, vertical)
             - c.lateral_lookahead * cot2 * (d[0] ** 2 + d[1] ** 2))
