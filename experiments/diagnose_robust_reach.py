@@ -127,6 +127,8 @@ def diagnose(env_name: str) -> dict:
     out = {"env": env_name, "episodes": EPISODES, "controller": description,
            "gains": gains, "rho": base.rho, "goal_tolerance": base.env_config.goal_tolerance,
            "machine": describe(), "rows": []}
+    if hasattr(base.env_config, "cone_nappes"):  # the quadcopters' barrier: 1 closed, 2 double
+        out["cone_nappes"] = base.env_config.cone_nappes
     for kappa in KAPPAS:
         for mode in MODES:
             config = base.override(shield=mode, **{"env.kappa": (kappa, kappa)})

@@ -28,6 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
+from dsrl_jax import configs
+
 # ``compare`` as experiments.common imports it, so this module follows the package's layout.
 from experiments.common import COMMITTED, ENVS, RESULTS, VARIANTS, compare, env_dir
 
@@ -544,7 +546,17 @@ def _setting(config: dict) -> str:
     shown = f"{kappa[0]:g}" if len(kappa) == 1 else f"({', '.join(f'{k:g}' for k in kappa)})"
     text = f"κ = {shown}, {config['episodes']} episodes"
     shift = config.get("train_shift", 0.0)
-    return text + (f", train_shift {shift:g}" if shift else "")
+    text += f", train_shift {shift:g}" if shift else ""
+    # Records of the paper's double cone sit beside the closed cone's default.
+    return text + (", the paper's double cone" if _cone_nappes(config) == 2 else "")
+
+
+def _cone_nappes(config: dict) -> int | None:
+    """A stored config's glide-slope barrier (None: not a quadcopter's). A
+    schema-2 config predates the field; its migration says what it meant."""
+    if config.get("schema") == 2:
+        config = configs.MIGRATIONS[2](config)
+    return config.get("env_config", {}).get("cone_nappes")
 
 
 def _variant_row(setting: str, summary: dict, evals: dict) -> str:

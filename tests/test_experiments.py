@@ -293,6 +293,18 @@ def test_robust_variants_table_reads_each_record_beside_the_comparison(tmp_path,
     assert make_table.robust_variants_markers("dubins2") in make_table.doc_blocks([res])
 
 
+def test_robust_variants_name_the_double_cone_of_a_quadcopter_record():
+    base = {"episodes": 600, "env": "quad2", "env_config": {"kappa": [2.0, 2.0]}}
+    closed = {**base, "env_config": {"kappa": [2.0, 2.0], "cone_nappes": 1}}
+    double = {**base, "env_config": {"kappa": [2.0, 2.0], "cone_nappes": 2}}
+    assert make_table._setting(closed) == "κ = (2, 2), 600 episodes"
+    assert make_table._setting(double) == "κ = (2, 2), 600 episodes, the paper's double cone"
+    # Schema 2 had no field: every quadcopter barrier was the double cone.
+    assert make_table._setting({**base, "schema": 2}).endswith("the paper's double cone")
+    assert make_table._setting({**base, "env": "dubins2", "schema": 2}) == \
+        "κ = (2, 2), 600 episodes"
+
+
 def _targets_comparison(env, modes):
     """``modes``: name -> (per-seed (violation, success) under the refined adversary,
     (violation, success) without a shift, for every seed)."""
