@@ -149,9 +149,14 @@ class EnvConfig:
             # The evaluation's shift of size rho must be one the set contains.
             raise ValueError(f"shift_dims {self.shift_dims} must lie within ambiguity_dims "
                              f"{self.ambiguity_dims}")
-        kappas = self.kappa if isinstance(self.kappa, tuple) else (self.kappa,)
+        kappas = self.kappas
         if len(kappas) not in (1, 2) or any(not k > 0 for k in kappas):
             raise ValueError(f"kappa must be a positive scalar or pair, got {self.kappa}")
+
+    @property
+    def kappas(self) -> tuple[float, ...]:
+        """``kappa`` as a tuple: one gain, or one per order of the barrier."""
+        return self.kappa if isinstance(self.kappa, tuple) else (self.kappa,)
 
     @property
     def shift_size(self) -> float:

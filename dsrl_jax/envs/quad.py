@@ -271,8 +271,7 @@ class Quad2Config(QuadConfig):
 
     def __post_init__(self):
         super().__post_init__()
-        kappas = self.kappa if isinstance(self.kappa, tuple) else (self.kappa,)
-        if self.discrete_time_margin and max(kappas) * self.dt > 1:
+        if self.discrete_time_margin and max(self.kappas) * self.dt > 1:
             # The sampled-data rows prove h(x+) >= (1 - k dt) h(x): a bound, and
             # the margin's worst case, only for k dt <= 1 (docs/method.md).
             raise ValueError(f"kappa * dt must be <= 1 for the sampled-data rows, got "

@@ -217,6 +217,11 @@ def _vertical_slope(env, z0, z1):
     return jnp.where(same, total, (z0**2 + z1**2) / jnp.where(same, 1.0, total))
 
 
+def _vertical_half_derivative(env, z):
+    """f'(z) / 2: |z| for z|z| (one nappe), z for z^2 (two)."""
+    return jnp.abs(z) if env.config.cone_nappes == 1 else z
+
+
 def _quad2_vertical(env, z, rate, k1, k2):
     """The vertical part of the sampled row: ``(b_z, coeff_z)`` of
     ``[psi(x+) - (1 - k2 dt) psi(x)] / dt`` with a = 0 and its a_z coefficient.
@@ -239,8 +244,8 @@ def _quad2_vertical(env, z, rate, k1, k2):
         second = jnp.where(z * z2 >= 0, 2.0 * sign * rate**2,
                            rate * (_vertical_slope(env, z1, z2) - slope_01) / tau)
     b = second + (k1 + k2) * rate * slope_01 + k1 * k2 * _vertical_height(env, z)
-    half_derivative = jnp.abs if env.config.cone_nappes == 1 else (lambda v: v)  # f' / 2
-    return b, (k1 * tau - 1.0) * half_derivative(z1) + 3.0 * half_derivative(z2)
+    return b, ((k1 * tau - 1.0) * _vertical_half_derivative(env, z1)
+               + 3.0 * _vertical_half_derivative(env, z2))
 
 
 def _quad2_rows(env, x, omega, kappa):
