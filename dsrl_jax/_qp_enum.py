@@ -157,19 +157,17 @@ def project_worst_row(x0, A, b, lo, hi):
     pick = jax.nn.one_hot(jnp.argmax(gap), k, dtype=dt)
     # A weighted sum, not a gather: exact (one weight is 1, the others 0).
     a, b_j = pick @ A, pick @ b
-    x, lam, _ = _qp_one.solve_one(x0, a, b_j, lo, hi, _qp_kkt.row_scale(a[None])[0])
-    return x, pick * lam, _single_row_residual(A, b, x, lam)
+    x, lam, _ = _qp_one.solve_one(x0, a, b_j, lo, hi, _qp_kkt.row_scale(a[None])[0],
+                                  far_when_unreached=True)
+    return x, pick * lam, _single_row_residual(A, b, x)
 
 
-def _single_row_residual(A, b, x, lam):
-    """The KKT residual of one-row closed forms (points x (..., m), multipliers
-    lam (...)): the other rows' violation, as each is exact for its own row. A
-    row tight only at a box vertex can round to "never reached", and `_qp_one`
-    then returns the largest float as its multiplier: such a candidate is left
-    to the active-set method (residual inf)."""
+def _single_row_residual(A, b, x):
+    """The KKT residual of one-row closed forms (points x (..., m)): the rows'
+    violation, as each is exact for its own row (a row that touches the box
+    only on a face gets that face's point, `_qp_one`'s far_when_unreached)."""
     res = jnp.maximum(jnp.max(-(x @ A.T + b), axis=-1), 0.0)
-    reached = lam < jnp.sqrt(jnp.finfo(x.dtype).max)
-    return jnp.where(jnp.isnan(res) | ~reached, jnp.inf, res)
+    return jnp.where(jnp.isnan(res), jnp.inf, res)
 
 
 def project_few(x0, A, b, lo, hi):
@@ -182,10 +180,11 @@ def project_few(x0, A, b, lo, hi):
     k, _ = A.shape
     dt = x0.dtype
     c = _qp_kkt.row_scale(A)
-    singles = jax.vmap(_qp_one.solve_one, in_axes=(None, 0, 0, None, None, 0))(x0, A, b, lo, hi, c)
+    one = functools.partial(_qp_one.solve_one, far_when_unreached=True)
+    singles = jax.vmap(one, in_axes=(None, 0, 0, None, None, 0))(x0, A, b, lo, hi, c)
     few = jnp.concatenate([jnp.clip(x0, lo, hi)[None], singles[0]])
     few_lam = jnp.concatenate([jnp.zeros((1, k), dt), jnp.diag(singles[1])])
-    res = _single_row_residual(A, b, few, jnp.concatenate([jnp.zeros((1,), dt), singles[1]]))
+    res = _single_row_residual(A, b, few)
     best = jnp.argmin(res)
     return few[best], few_lam[best], res[best]
 

@@ -17,12 +17,18 @@ import jax.numpy as jnp
 
 
 def solve_one(u_ref: jax.Array, a: jax.Array, b: jax.Array, lo: jax.Array, hi: jax.Array,
-              c: jax.Array):
+              c: jax.Array, far_when_unreached: bool = False):
     """Projects u_ref onto {lo <= u <= hi, a·u + b >= 0}.
 
     Args:
         u_ref, a, lo, hi: (m,) arrays; b: () scalar.
         c: () power of two with max|c a| in [1/2, 1) (`_qp_kkt.row_scale`).
+        far_when_unreached: (static) where the row touches the box only on
+            the face that maximises a·u and rounding keeps g < 0 at every
+            breakpoint although g(+inf) >= 0, return that face's point with
+            the last breakpoint as multiplier (the answer up to rounding)
+            instead of the largest float. The k = 1 path keeps the latter
+            (the same u; its multiplier says "reached only at infinity").
 
     Returns:
         (u, lam, feasible): the projection (or the least-violation point when
@@ -64,7 +70,10 @@ def solve_one(u_ref: jax.Array, a: jax.Array, b: jax.Array, lo: jax.Array, hi: j
     u_far = jnp.where(a > 0, hi, jnp.where(a < 0, lo, jnp.clip(u_ref, lo, hi)))
     lam_far = jnp.max(ts)
     active = g0 < 0
-    lam = jnp.where(active, jnp.where(feasible, lam, lam_far), 0.0)
+    on_face = ~feasible
+    if far_when_unreached:
+        on_face = on_face | (t_next >= big)
+    lam = jnp.where(active, jnp.where(on_face, lam_far, lam), 0.0)
     u = jnp.clip(u_ref + lam * a, lo, hi)
-    u = jnp.where(active & ~feasible, u_far, u)
+    u = jnp.where(active & on_face, u_far, u)
     return u, lam, feasible

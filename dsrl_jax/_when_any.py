@@ -50,10 +50,13 @@ def _compacted(fn, bulk, flag, args):
         return at + chunk, outs
 
     def run(outs):
-        # Flagged instances first, in their order; the tail pads with index
-        # n, which every gather clamps and every scatter drops.
-        order = jnp.argsort(~flag, stable=True)
-        order = jnp.concatenate([order, jnp.full((chunk,), n, order.dtype)])
+        # The flagged instances' indices first, in their order (each goes to
+        # its rank among them: a prefix sum and a scatter, not a sort); the
+        # rest and the tail pad with index n, which every gather clamps and
+        # every scatter drops.
+        rank = jnp.cumsum(flag.astype(jnp.int32)) - 1
+        order = jnp.full((n + chunk,), n, jnp.int32).at[jnp.where(flag, rank, n + chunk)].set(
+            jnp.arange(n, dtype=jnp.int32), mode="drop")
         start = jnp.zeros((), order.dtype)
         return jax.lax.while_loop(lambda c: c[0] < n_flagged, lambda c: body(c, order),
                                   (start, outs))[1]

@@ -12,8 +12,8 @@ methods against rounding, they do not stop a convergent iteration early:
   (`_qp_one`), with no loop, so jit(vmap) costs no more than the worst case.
 * k = 2..4 on m <= 4: active sets enumerated in closed form (`_qp_enum`),
   in tiers that each run only on the instances the earlier ones left
-  (`_when_any`): no active row (the clip), one (each row by `_qp_one`),
-  then two or more, then the infeasible ones; an instance whose best
+  (`_when_any`): no active row (the clip), the most violated row alone
+  (`_qp_one`), two or more, the infeasible ones, another row alone; an instance whose best
   candidate no tier certifies goes to the next item (`_solve_rows`).
 * k >= 2 otherwise: the Goldfarb-Idnani dual active-set method on rows and bounds
   together (`_qp_dual`). Each full step strictly increases the dual
@@ -299,12 +299,17 @@ def _infeasible_rows(lo, hi, *scaled):
             (res_s <= tol) & (res <= tol))
 
 
-# The tiers after the clip, in order, and whether each runs only on the
-# instances the earlier ones left (gathered by `_when_any`) or on all of them:
-# the worst row's closed form answers most instances a shield meets that the
-# clip does not, and there gathering them would cost more than it saves.
-_TIERS = ((_worst_row, False), (_table_rows, True), (_few_rows, True),
-          (_infeasible_rows, True))
+# The tiers after the clip, in order, and how each runs: on every instance
+# (None: the worst row's closed form answers most instances a shield meets
+# that the clip does not, and there gathering them would cost more than it
+# saves), or only on the instances the earlier ones left, gathered by
+# `_when_any` in large chunks ("bulk") or small ones. The other rows alone
+# come last: the infeasible tier also answers a feasible instance whose box
+# has a feasible vertex (its slack is then 0 and it projects on every
+# candidate), so the few that remain run in small chunks instead of k closed
+# forms on every instance the table left (most of them infeasible).
+_TIERS = ((_worst_row, None), (_table_rows, "bulk"), (_infeasible_rows, "bulk"),
+          (_few_rows, "small"))
 
 
 def _solve_rows(u_ref, A, b, lo, hi, e_row):
@@ -325,10 +330,11 @@ def _solve_rows(u_ref, A, b, lo, hi, e_row):
     1. one active row, the one the clip violates most: its closed form
        (`_worst_row`, run on every instance);
     2. two or more active rows: the enumeration's table (`_table_rows`);
-    3. one active row that is not the most violated: each row alone, in
+    3. no feasible candidate: the least-squares slack and the projection
+       onto the slackened rows, enumerated (`_infeasible_rows`; it also
+       answers a feasible instance with a feasible box vertex);
+    4. one active row that is not the most violated: each row alone, in
        closed form (`_few_rows`);
-    4. no feasible candidate: the least-squares slack and the projection
-       onto the slackened rows, enumerated (`_infeasible_rows`);
     5. a residual that rounding keeps above the tolerance: the active-set
        method (`_active_set_rows`).
 
@@ -351,7 +357,8 @@ def _solve_rows(u_ref, A, b, lo, hi, e_row):
     # cost 9x its work even when it ran nothing.
     data = (lo, hi, *z)
     for tier, gathered in _TIERS:
-        new = _when_any.when_any(tier, ~done, *data, bulk=True) if gathered else tier(*data)
+        new = (tier(*data) if gathered is None
+               else _when_any.when_any(tier, ~done, *data, bulk=gathered == "bulk"))
         out = tuple(jnp.where(done, o, n) for o, n in zip(out, new[:4], strict=True))
         done = done | new[4]
     last = _when_any.when_any(_active_set_rows, ~done, u_ref, A, b, lo, hi, e_row)

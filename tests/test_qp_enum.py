@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from dsrl_jax import _qp_dual, _qp_enum, _qp_kkt, _when_any, qp
+from dsrl_jax import _qp_dual, _qp_enum, _qp_kkt, _qp_one, _when_any, qp
 from tests.test_qp import batched_solve, kkt_residuals, make_instances
 
 # ---------------------------------------------------------------- _when_any
@@ -117,6 +117,48 @@ def test_enumeration_alone_finds_the_projection_float64(k, m):
     assert found >= n // 2
 
 
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_a_row_that_touches_the_box_at_a_vertex_is_answered_in_closed_form(dtype):
+    """A row a.u + b >= 0 whose largest value over the box is 0 up to a few
+    ulps (b = -a.v, v the box vertex that maximises a.u) is feasible only at v
+    (up to rounding). The one-row closed form can then see g < 0 at every
+    breakpoint although g(+inf) >= 0; with far_when_unreached it answers v
+    with a finite multiplier, so `project_few` and `project_worst_row`
+    certify the instance (a second row, satisfied everywhere on the box,
+    makes it k = 2) instead of leaving it to the active-set method, and
+    qp.solve returns v. "v" up to rounding: a box point where the row holds
+    up to its evaluation's rounding plus the 3 ulps of b, below
+    16 eps (|a|_1 + |b|), lies within that over |a_i| of v_i. The data are
+    built so that the unreached case occurs (else the test would check
+    nothing)."""
+    rng = np.random.default_rng(3)
+    n, m = 4000, 3
+    with jax.enable_x64(dtype == np.float64):
+        a = rng.normal(size=(n, m)).astype(dtype)
+        lo, hi = -np.ones((n, m), dtype), np.ones((n, m), dtype)
+        v = np.where(a > 0, hi, lo)
+        b = (-(a.astype(np.float64) * v).sum(1)).astype(dtype)
+        b = b + rng.integers(-3, 4, size=n).astype(dtype) * np.spacing(np.abs(b)).astype(dtype)
+        u = (2 * rng.normal(size=(n, m))).astype(dtype)
+        c = jax.vmap(lambda r: _qp_kkt.row_scale(r[None])[0])(a)
+        _, lam_k1, feasible = jax.jit(jax.vmap(_qp_one.solve_one))(u, a, b, lo, hi, c)
+        unreached = np.asarray(feasible) & (np.asarray(lam_k1) >= np.sqrt(np.finfo(dtype).max))
+        assert unreached.sum() >= 10
+        A = np.stack([a, a], 1)
+        B = np.stack([b, np.full(n, 10.0, dtype)], 1)
+        tol = qp.ENUM_EPS * np.finfo(dtype).eps
+        eps = np.finfo(dtype).eps
+        near = (16 * eps * (np.abs(a).sum(1) + np.abs(b)))[:, None] / np.abs(a)
+        for project in (_qp_enum.project_few, _qp_enum.project_worst_row):
+            x, lam, res = (np.asarray(t) for t in jax.jit(jax.vmap(project))(u, A, B, lo, hi))
+            assert np.all(res[unreached] <= tol)
+            assert np.all(np.isfinite(lam[unreached]))
+            assert np.all(np.abs(x - v)[unreached] <= near[unreached])
+        x, info = jax.jit(jax.vmap(qp.solve))(u, A, B, lo, hi)
+        assert np.all(np.abs(np.asarray(x) - v)[unreached] <= near[unreached])
+        assert np.all(np.asarray(info.feasible)[unreached])
+
+
 @pytest.mark.parametrize("k,m", [(2, 2), (3, 3), (4, 2), (4, 4)])
 def test_least_slack_matches_wolfe_float64(k, m):
     """The enumerated least-squares slack equals Wolfe's nearest point (an
@@ -166,35 +208,46 @@ def test_enumerated_shapes():
     assert not _qp_enum.supported(5, 2) and not _qp_enum.supported(2, 5)
 
 
+def _first_tiers(u, A, b, lo, hi):
+    """Per instance, the first tier of `qp._solve_rows` that certifies it
+    (0 the clip, t the t-th of `qp._TIERS`, -1 none: the active-set method)."""
+    e_row = jax.vmap(lambda A, b: _qp_kkt.binade(
+        jnp.max(jnp.abs(jnp.concatenate([A, b[:, None]], 1)), 1)))(A, b)
+    c = 2.0 ** (-e_row)
+    z = jax.vmap(qp._scale_rows)(u, A * c[..., None], b * c, lo, hi, e_row)
+    done = np.asarray(jax.vmap(lambda z: jnp.max(-(z.An @ jnp.clip(z.x0, z.lon, z.hin)
+                                                  + z.bn)) <= qp.ENUM_EPS * 2.0 ** -52)(z))
+    first = np.where(done, 0, -1)
+    for t, (tier, _) in enumerate(qp._TIERS, start=1):
+        certified = np.asarray(jax.jit(jax.vmap(tier))(lo, hi, *z)[4])
+        first = np.where((first < 0) & certified, t, first)
+    return first
+
+
 def test_each_tier_is_reached_and_answers_as_clarabel_does():
     """`qp._solve_rows` answers an instance by the first tier that certifies it:
-    the clip, the most violated row alone, two rows (the table), a row that is
-    not the most violated alone, or the infeasible tier. On generic (k, m) =
-    (2, 2) data every tier is the first for some instances (about 0.3% reach
-    the third, "another row alone"), and on each tier's instances qp.solve is
-    the projection (Clarabel; 1e-8 as above)."""
+    the clip, the most violated row alone, two rows or more (the table), the
+    infeasible tier, or a row that is not the most violated alone. On generic
+    data every tier is the first for some instances: (k, m) = (2, 2) reaches
+    all but the last (there the infeasible tier, which projects on every
+    candidate once its slack is 0, answers the instances with a feasible box
+    vertex), (3, 3) the last too (about 0.1%); and on each tier's instances
+    qp.solve is the projection (Clarabel; 1e-8 as above)."""
     rng = np.random.default_rng(7)
-    n, k, m = 20000, 2, 2
-    u, A, b = rng.normal(size=(n, m)) * 2, rng.normal(size=(n, k, m)), rng.normal(size=(n, k))
-    lo, hi = -np.ones((n, m)), np.ones((n, m))
-    with jax.enable_x64(True):
-        e_row = jax.vmap(lambda A, b: _qp_kkt.binade(
-            jnp.max(jnp.abs(jnp.concatenate([A, b[:, None]], 1)), 1)))(A, b)
-        c = 2.0 ** (-e_row)
-        z = jax.vmap(qp._scale_rows)(u, A * c[..., None], b * c, lo, hi, e_row)
-        done = np.asarray(jax.vmap(lambda z: jnp.max(-(z.An @ jnp.clip(z.x0, z.lon, z.hin)
-                                                      + z.bn)) <= qp.ENUM_EPS * 2.0 ** -52)(z))
-        first = np.where(done, 0, -1)
-        for t, (tier, _) in enumerate(qp._TIERS, start=1):
-            certified = np.asarray(jax.jit(jax.vmap(tier))(lo, hi, *z)[4])
-            first = np.where((first < 0) & certified, t, first)
-        x, info = batched_solve(u, A, b, lo, hi)
-        x, feasible = np.asarray(x), np.asarray(info.feasible)
-    for t in range(len(qp._TIERS) + 1):
-        chosen = np.flatnonzero(first == t)
-        assert chosen.size > 0, f"no instance reaches tier {t}"
-        for i in chosen[:10]:
-            ref = _clarabel(u[i], A[i], b[i], lo[i], hi[i])
-            assert (ref is None) == (not feasible[i]), (t, i)
-            if ref is not None:
-                assert np.abs(x[i] - ref).max() <= 1e-8, (t, i)
+    reached = set()
+    for n, k, m in ((20000, 2, 2), (20000, 3, 3)):
+        u, A, b = rng.normal(size=(n, m)) * 2, rng.normal(size=(n, k, m)), rng.normal(size=(n, k))
+        lo, hi = -np.ones((n, m)), np.ones((n, m))
+        with jax.enable_x64(True):
+            first = _first_tiers(u, A, b, lo, hi)
+            x, info = batched_solve(u, A, b, lo, hi)
+            x, feasible = np.asarray(x), np.asarray(info.feasible)
+        for t in range(len(qp._TIERS) + 1):
+            chosen = np.flatnonzero(first == t)
+            reached |= {t} if chosen.size else set()
+            for i in chosen[:10]:
+                ref = _clarabel(u[i], A[i], b[i], lo[i], hi[i])
+                assert (ref is None) == (not feasible[i]), (k, t, i)
+                if ref is not None:
+                    assert np.abs(x[i] - ref).max() <= 1e-8, (k, t, i)
+    assert reached == set(range(len(qp._TIERS) + 1)), reached
