@@ -22,6 +22,7 @@ from dsrl_jax.experiment.machine import describe
 
 START, END = "<!-- bench-qp:start -->", "<!-- bench-qp:end -->"
 M = 3
+OURS_SECONDS = 1.0  # timed calls of ours per row, at least
 
 
 def _problems(n, k, seed=0):
@@ -61,12 +62,16 @@ def _boxosqp(grad):
     return jax.jit(jax.grad(loss, argnums=(0, 1, 2, 3, 4)))
 
 
-def _time(fn, args, reps):
+def _time(fn, args, reps, min_seconds=0.0):
+    """(median steady-state call, compile): at least `reps` timed calls, and
+    more until they add up to `min_seconds` (calls of a few ms vary by tens of
+    percent from one to the next on a shared CPU, so a few do not settle the
+    median)."""
     t0 = time.perf_counter()
     jax.block_until_ready(fn(*args))
     first = time.perf_counter() - t0
     runs = []
-    for _ in range(reps):
+    while len(runs) < reps or sum(runs) < min_seconds:
         t0 = time.perf_counter()
         jax.block_until_ready(fn(*args))
         runs.append(time.perf_counter() - t0)
@@ -89,8 +94,8 @@ def run(reps=7, ks=(1, 2, 3, 4)):
             infeasible = 1 - float(np.mean(jax.jit(jax.vmap(qp.solve))(*args)[1].feasible))
             feasible_args = _feasible_problems(batch, k)
             for grad in (False, True):
-                ours, c_ours = _time(_ours(grad), args, reps)
-                ours_f, _ = _time(_ours(grad), feasible_args, reps)
+                ours, c_ours = _time(_ours(grad), args, reps, OURS_SECONDS)
+                ours_f, _ = _time(_ours(grad), feasible_args, reps, OURS_SECONDS)
                 osqp_reps = max(2, reps // 3) if batch > 1 else reps
                 theirs, c_theirs = _time(_boxosqp(grad), args, osqp_reps)
                 rows.append((k, batch, "solve+VJP" if grad else "solve", infeasible,
@@ -103,15 +108,16 @@ def run(reps=7, ks=(1, 2, 3, 4)):
 def _markdown(rows, command):
     lines = ["## QP layer (`dsrl_jax.qp`) vs jaxopt BoxOSQP", "",
              f"Machine: {describe()}. float32, m = {M}, jit(vmap), median of repeated "
-             "timed calls after block_until_ready. BoxOSQP: tol 1e-5, implicit diff. "
+             f"timed calls after block_until_ready (ours: at least {OURS_SECONDS:g} s of them). BoxOSQP: tol 1e-5, implicit diff. "
              "Compile = first call minus steady-state call.", "",
              "Data: u_ref ~ N(0, 4), rows and offsets ~ N(0, 1), box [-1, 1]^3; the "
              "\"infeasible\" column is the share of those instances whose box misses the "
              "rows (the least-violation tiers answer them). \"ours, feasible\" times "
              "instances of the same law that are feasible, as a shield's usually are. "
-             "k >= 2 is solved in tiers (docs/qp.md): at most one active row in closed "
-             "form, then the enumeration of multi-row active sets, then the infeasible "
-             "ones, each tier only on the instances that need it.", "",
+             "k >= 2 is solved in tiers (docs/qp.md): no active row or the most violated "
+             "one alone in closed form, then the enumeration of multi-row active sets, "
+             "then the infeasible ones, then another row alone, each tier only on the "
+             "instances that need it.", "",
              f"Command: `{command}`", "",
              "| k | batch | op | infeasible | ours solves/s | ours, feasible | "
              "BoxOSQP solves/s | speedup | ours compile s | BoxOSQP compile s |",
