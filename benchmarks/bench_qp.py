@@ -108,7 +108,8 @@ def run(reps=7, ks=(1, 2, 3, 4)):
 def _markdown(rows, command):
     lines = ["## QP layer (`dsrl_jax.qp`) vs jaxopt BoxOSQP", "",
              f"Machine: {describe()}. float32, m = {M}, jit(vmap), median of repeated "
-             f"timed calls after block_until_ready (ours: at least {OURS_SECONDS:g} s of them). BoxOSQP: tol 1e-5, implicit diff. "
+             f"timed calls after block_until_ready (ours: at least {OURS_SECONDS:g} s of "
+             "them). BoxOSQP: tol 1e-5, implicit diff. "
              "Compile = first call minus steady-state call.", "",
              "Data: u_ref ~ N(0, 4), rows and offsets ~ N(0, 1), box [-1, 1]^3; the "
              "\"infeasible\" column is the share of those instances whose box misses the "

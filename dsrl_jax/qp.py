@@ -13,8 +13,9 @@ methods against rounding, they do not stop a convergent iteration early:
 * k = 2..4 on m <= 4: active sets enumerated in closed form (`_qp_enum`),
   in tiers that each run only on the instances the earlier ones left
   (`_when_any`): no active row (the clip), the most violated row alone
-  (`_qp_one`), two or more, the infeasible ones, another row alone; an instance whose best
-  candidate no tier certifies goes to the next item (`_solve_rows`).
+  (`_qp_one`), two or more, the infeasible ones, another row alone; an
+  instance whose best candidate no tier certifies goes to the next item
+  (`_solve_rows`).
 * k >= 2 otherwise: the Goldfarb-Idnani dual active-set method on rows and bounds
   together (`_qp_dual`). Each full step strictly increases the dual
   objective, so no active set repeats: the method is finite, and at most
