@@ -8,6 +8,7 @@ Run: .venv/bin/python -m benchmarks.bench_train --out docs/benchmarks.md
 from __future__ import annotations
 
 import argparse
+import statistics
 import time
 from pathlib import Path
 
@@ -21,6 +22,11 @@ from dsrl_jax.experiment.machine import describe
 from dsrl_jax.experiment.runner import seed_keys
 
 START, END = "<!-- bench-train:start -->", "<!-- bench-train:end -->"
+
+
+# Timed chunks per row, median taken: one chunk of a few tenths of a second
+# varies by tens of percent on a shared CPU.
+REPEATS = 3
 
 
 def measure(env: str, shield: str, seeds: int, episodes: int = 2, obstacles=None) -> dict:
@@ -38,10 +44,13 @@ def measure(env: str, shield: str, seeds: int, episodes: int = 2, obstacles=None
     compile_s = time.perf_counter() - t
     state, m = compiled(state, jnp.int32(0))  # warm: past the warm-up, buffers filled
     jax.block_until_ready(m)
-    t = time.perf_counter()
-    state, m = compiled(state, jnp.int32(episodes))
-    jax.block_until_ready(m)
-    run_s = time.perf_counter() - t
+    runs = []
+    for i in range(1, REPEATS + 1):
+        t = time.perf_counter()
+        state, m = compiled(state, jnp.int32(i * episodes))
+        jax.block_until_ready(m)
+        runs.append(time.perf_counter() - t)
+    run_s = statistics.median(runs)
     steps = seeds * episodes * fns.env.horizon
     return {"env": env, "shield": shield, "seeds": seeds, "steps_per_s": steps / run_s,
             "compile_s": compile_s, "rows": len(fns.env.relative_degrees)}
@@ -72,7 +81,8 @@ def main(argv=None):
         f"Env `{args.env}`, horizon 200, DDPG 2x64 MLPs, batch 128, one update per env step "
         "with the actor's gradient through the QP shield; `dsrl` adds the end-of-episode "
         "omega ascent (a `jax.grad` through a shielded rollout). Steps/s are the total over "
-        "all seeds of one jitted chunk of 2 episodes after warm-up; compile time is "
+        f"all seeds of a jitted chunk of 2 episodes after warm-up, the median of {REPEATS} "
+        "consecutive chunks; compile time is "
         "`lower().compile()` of that chunk. Rows 3: the same env with the discs "
         f"{THREE_DISCS} (`dsrl_jax.envs.dubins.THREE_DISCS`, the `dubins1_discs` env), "
         "a three-row QP.",
