@@ -137,8 +137,21 @@ def project(x0, A, b, lo, hi):
         clip(x0 + A^T lam) at the solution) and its KKT residual in the
         data's units (0 at the exact solution, up to rounding).
     """
-    few, table = project_few(x0, A, b, lo, hi), project_table(x0, A, b, lo, hi)
+    return project_conditioned(x0, A, b, lo, hi)[:3]
+
+
+def project_conditioned(x0, A, b, lo, hi):
+    """`project`, and the condition of the best candidate's row set.
+
+    Returns:
+        (x, lam, residual, cond): as `project`, and 1 / the smallest
+        Gram-Schmidt pivot of the candidate's rows on its free coordinates
+        (rows unit, so >= 1; 1 for the closed forms), about cond(A_RF): the
+        rounding of its row values grows with it.
+    """
+    few, table = project_few(x0, A, b, lo, hi), _table(x0, A, b, lo, hi)
     first = few[2] <= table[2]
+    few = few + (jnp.ones((), x0.dtype),)
     return tuple(jnp.where(first, f, t) for f, t in zip(few, table, strict=True))
 
 
@@ -191,6 +204,11 @@ def project_few(x0, A, b, lo, hi):
 
 def project_table(x0, A, b, lo, hi):
     """`project` over the candidates with two or more rows (`candidates`)."""
+    return _table(x0, A, b, lo, hi)[:3]
+
+
+def _table(x0, A, b, lo, hi):
+    """`project_table`, and its best candidate's condition (`project_conditioned`)."""
     k, m = A.shape
     dt = x0.dtype
     F, H, R = _masks(k, m, False)
@@ -225,10 +243,17 @@ def project_table(x0, A, b, lo, hi):
     # NaN residuals (an overflowing candidate) never win.
     res = jnp.where(jnp.isnan(res), jnp.inf, res)
     best = jnp.argmin(res)
-    return jnp.stack(x, -1)[best], jnp.stack(lam, -1)[best], res[best]
+    pivot = functools.reduce(jnp.minimum, [L[j][j] for j in range(k)])
+    return (jnp.stack(x, -1)[best], jnp.stack(lam, -1)[best], res[best],
+            1.0 / jnp.maximum(pivot[best], jnp.finfo(dt).tiny))
 
 
 def least_slack(A, b, lo, hi):
+    """The least-squares slack and its residual (`least_slack_conditioned`)."""
+    return least_slack_conditioned(A, b, lo, hi)[:2]
+
+
+def least_slack_conditioned(A, b, lo, hi):
     """The least-squares slack s* = argmin_{lo <= x <= hi} |max(0, -(A x + b))|.
 
     For infeasible problems (s* != 0): the candidates that can only give
@@ -239,8 +264,10 @@ def least_slack(A, b, lo, hi):
         lo, hi: (m,) bounds of unit scale.
 
     Returns:
-        (s, residual): s* >= 0 of the best candidate and its KKT residual
-        (dimensionless; 0 at the exact answer, up to rounding).
+        (s, residual, cond): s* >= 0 of the best candidate, its KKT residual
+        (dimensionless; 0 at the exact answer, up to rounding) and the
+        condition of its least squares, cond(A_SF) (1 at a vertex): s* is
+        computed to about eps cond (|A x| + |b|).
     """
     k, m = A.shape
     dt = A.dtype
@@ -253,9 +280,9 @@ def least_slack(A, b, lo, hi):
     # Gram-Schmidt of the free columns of A_S: A_SF = Q U, U = T^T upper
     # triangular; a column's floor is relative to its own norm.
     cols = [[jnp.where(S[j] & F[i], a[j][i], 0.0) for j in range(k)] for i in range(m)]
-    floors = [1024 * jnp.finfo(dt).eps * jnp.maximum(
-        jnp.sqrt(sum(jnp.where(S[j], a[j][i] ** 2, 0.0) for j in range(k))), tiny)
-        for i in range(m)]
+    col_norms = [jnp.maximum(jnp.sqrt(sum(jnp.where(S[j], a[j][i] ** 2, 0.0)
+                                          for j in range(k))), tiny) for i in range(m)]
+    floors = [1024 * jnp.finfo(dt).eps * n for n in col_norms]
     q, T, valid = _gram_schmidt(cols, F, floors)
     cs = [jnp.where(S[j], c[j], 0.0) for j in range(k)]
     z = [-_dot(q[i], cs) for i in range(m)]
@@ -286,4 +313,10 @@ def least_slack(A, b, lo, hi):
     res = jnp.concatenate([jnp.maximum(res_v, 0.0), res])
     res = jnp.where(jnp.isnan(res), jnp.inf, res)
     best = jnp.argmin(res)
-    return mu[best], res[best]
+    # The condition of A_SF: its largest column norm over its smallest
+    # Gram-Schmidt pivot (1 at a vertex, where no solve enters s*).
+    big = functools.reduce(jnp.maximum, [jnp.where(F[i], col_norms[i], 0.0) for i in range(m)])
+    small = functools.reduce(jnp.minimum, [jnp.where(F[i], T[i][i], jnp.inf) for i in range(m)])
+    cond = big / jnp.maximum(small, tiny)
+    cond = jnp.concatenate([jnp.ones(len(at_hi), dt), cond])
+    return mu[best], res[best], jnp.maximum(cond[best], 1.0)

@@ -287,17 +287,32 @@ _table_rows = functools.partial(_enumerated, _qp_enum.project_table)
 
 def _infeasible_rows(lo, hi, *scaled):
     """Where no projection candidate is feasible: the least-squares slack s*,
-    then the projection onto the slackened rows, both enumerated."""
+    then the projection onto the slackened rows, both enumerated.
+
+    The slackened rows (s*_j > 0) are tight at every least-violation point,
+    so the second projection is onto a face of zero width. Where rows are
+    nearly opposite it meets them at a small angle, and the residual that
+    the exact answer has once rounded grows with the conditioning: eps
+    cond(A_SF) from s* itself (`_qp_enum.least_slack_conditioned`), eps
+    cond(A_RF) from the candidate's solve (`_qp_enum.project_conditioned`),
+    eps |lam|_1 from its multipliers and the clamped coordinates' sign test
+    (lam grows as 1 / the angle). So an infeasible instance's candidate is
+    accepted within ENUM_EPS eps (1 + cond(A_SF) + cond(A_RF) + |lam|_1);
+    the active-set method meets the same conditioning (docs/qp.md, tier 3).
+    """
     z = _Scaled(*scaled)
     dt = z.x0.dtype
     tol = ENUM_EPS * jnp.finfo(dt).eps
-    s_w, res_s = _qp_enum.least_slack(z.A_w, z.b_w / z.sigma, z.lon, z.hin)
+    s_w, res_s, cond_s = _qp_enum.least_slack_conditioned(z.A_w, z.b_w / z.sigma, z.lon, z.hin)
     s = s_w * z.inv_w
     s_rel = s * z.inv_n
-    x, lam_n, res = _qp_enum.project(z.x0, z.An, z.bn + s_rel, z.lon, z.hin)
+    x, lam_n, res, cond = _qp_enum.project_conditioned(z.x0, z.An, z.bn + s_rel, z.lon, z.hin)
     feasible = jnp.max(s_rel) <= 64 * jnp.finfo(dt).eps
+    # A feasible instance (s* = 0: a box vertex meets the rows) keeps the
+    # absolute tolerance, which its feasibility certificate assumes.
+    rounding = jnp.where(feasible, 1.0, 1.0 + cond_s + cond + jnp.sum(jnp.abs(lam_n)))
     return (jnp.clip(x * z.sigma, lo, hi), lam_n * z.sigma * z.inv_n, feasible, s * z.sigma,
-            (res_s <= tol) & (res <= tol))
+            (res_s <= tol) & (res <= tol * rounding))
 
 
 # The tiers after the clip, in order, and how each runs: on every instance

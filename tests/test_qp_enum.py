@@ -208,20 +208,98 @@ def test_enumerated_shapes():
     assert not _qp_enum.supported(5, 2) and not _qp_enum.supported(2, 5)
 
 
-def _first_tiers(u, A, b, lo, hi):
-    """Per instance, the first tier of `qp._solve_rows` that certifies it
-    (0 the clip, t the t-th of `qp._TIERS`, -1 none: the active-set method)."""
+def _scaled(u, A, b, lo, hi):
+    """The batch's data as `qp._solve_rows` hands it to its tiers (`qp._Scaled`)."""
     e_row = jax.vmap(lambda A, b: _qp_kkt.binade(
         jnp.max(jnp.abs(jnp.concatenate([A, b[:, None]], 1)), 1)))(A, b)
     c = 2.0 ** (-e_row)
-    z = jax.vmap(qp._scale_rows)(u, A * c[..., None], b * c, lo, hi, e_row)
+    return jax.vmap(qp._scale_rows)(u, A * c[..., None], b * c, lo, hi, e_row)
+
+
+def _first_tiers(u, A, b, lo, hi):
+    """Per instance, the first tier of `qp._solve_rows` that certifies it
+    (0 the clip, t the t-th of `qp._TIERS`, -1 none: the active-set method)."""
+    z = _scaled(u, A, b, lo, hi)
+    eps = jnp.finfo(u.dtype).eps
     done = np.asarray(jax.vmap(lambda z: jnp.max(-(z.An @ jnp.clip(z.x0, z.lon, z.hin)
-                                                  + z.bn)) <= qp.ENUM_EPS * 2.0 ** -52)(z))
+                                                  + z.bn)) <= qp.ENUM_EPS * eps)(z))
     first = np.where(done, 0, -1)
     for t, (tier, _) in enumerate(qp._TIERS, start=1):
         certified = np.asarray(jax.jit(jax.vmap(tier))(lo, hi, *z)[4])
         first = np.where((first < 0) & certified, t, first)
     return first
+
+
+@pytest.mark.parametrize("k", [2, 3])
+def test_infeasible_tier_accepts_near_opposite_rows_within_their_rounding_float32(k):
+    """Two nearly opposite unit rows that both fail by g/2 at a point p of the
+    box (a_2 = -a_1 + delta n, delta <= g / (9 |n|), so no point of the box
+    meets both; for k = 3 a third random row), u_ref ~ N(0, 4): the
+    slackened rows are tight at every least-violation point, so the
+    tie-break projection is onto a face of zero width, reached at a small
+    angle, with multipliers of 1e2 and more. The infeasible tier accepts a
+    candidate within the rounding such a candidate has, ENUM_EPS eps (1 +
+    cond(A_SF) + cond(A_RF) + |lam|_1) (`qp._infeasible_rows`), not within
+    ENUM_EPS eps alone: it answers instances that the absolute tolerance
+    sends on to the active-set method (at least half of them here), and
+    every instance it answers has a least violation within what it accepted:
+    float64's plus sqrt(k) times that rounding bound (each row's value is
+    off by at most the accepted residual), plus 1e-6 (about 8 float32 eps of
+    the data, as `test_float32_infeasible_matches_float64`). The tie-break
+    (the distance to u_ref) is not checked here: offsets moved by the bound
+    move it at first order by |lam|_1 bound / |u - u_ref| (its derivatives
+    in the offsets are the multipliers), of order 1 on this data, which
+    no answer of float32 would fail."""
+    rng = np.random.default_rng(40 + k)
+    n, m = 2000, 3
+    a1 = rng.normal(size=(n, m))
+    a1 /= np.linalg.norm(a1, axis=1, keepdims=True)
+    direction = rng.normal(size=(n, m))
+    g = rng.uniform(0.05, 0.3, size=n)
+    delta = g / (9 * np.linalg.norm(direction, axis=1)) * rng.uniform(0.1, 1, size=n)
+    a2 = -a1 + delta[:, None] * direction
+    p = rng.uniform(-0.3, 0.3, size=(n, m))
+    A = np.stack([a1, a2], 1)
+    b = np.stack([-(a1 * p).sum(1) - g / 2, -(a2 * p).sum(1) - g / 2], 1)
+    if k == 3:
+        A = np.concatenate([A, rng.normal(size=(n, 1, m))], 1)
+        b = np.concatenate([b, rng.normal(size=(n, 1))], 1)
+    u, lo, hi = rng.normal(size=(n, m)) * 2, -np.ones((n, m)), np.ones((n, m))
+    data = [x.astype(np.float32) for x in (u, A, b, lo, hi)]
+    u32, info32 = batched_solve(*data)
+    assert not np.asarray(info32.feasible).any()
+    lam = np.abs(np.asarray(info32.multipliers)).sum(1)
+    assert np.quantile(lam, 0.5) >= 100  # the data is ill conditioned, as meant
+    z = _scaled(*data)
+    tier = np.asarray(jax.jit(jax.vmap(qp._infeasible_rows))(lo, hi, *z)[4])
+    eps = np.finfo(np.float32).eps
+
+    def accepted(z):
+        # The residual and the bound of the tier, in units of the data scale sigma.
+        s_w, res_s, cond_s = _qp_enum.least_slack_conditioned(z.A_w, z.b_w / z.sigma, z.lon,
+                                                              z.hin)
+        _, lam_n, res, cond = _qp_enum.project_conditioned(
+            z.x0, z.An, z.bn + s_w * z.inv_w * z.inv_n, z.lon, z.hin)
+        bound = qp.ENUM_EPS * eps * (1 + cond_s + cond + jnp.sum(jnp.abs(lam_n)))
+        return jnp.maximum(res_s, res) <= qp.ENUM_EPS * eps, bound * z.sigma
+
+    absolute, bound = (np.asarray(x) for x in jax.jit(jax.vmap(accepted))(z))
+    assert tier.sum() > absolute.sum()
+    first = _first_tiers(*data)
+    answered = first == 1 + [t for t, _ in qp._TIERS].index(qp._infeasible_rows)
+    assert answered.sum() >= n // 2
+    d64 = [x.astype(np.float64) for x in data]
+    with jax.enable_x64(True):
+        u64 = np.asarray(batched_solve(*d64)[0])
+    u32 = np.asarray(u32).astype(np.float64)
+
+    def violation(x):
+        return np.linalg.norm(np.maximum(0, -(np.einsum("nkm,nm->nk", d64[1], x) + d64[2])),
+                              axis=1)
+
+    excess = violation(u32) - violation(u64)
+    row_norm = np.linalg.norm(d64[1], axis=2).max(axis=1)  # bound is for unit rows
+    assert np.all(excess[answered] <= np.sqrt(k) * (row_norm * bound)[answered] + 1e-6)
 
 
 def test_each_tier_is_reached_and_answers_as_clarabel_does():
