@@ -5,7 +5,7 @@ For `benchmarks.bench_qp`'s float32 k = 2 and k = 3 data (4,096 instances
 each), the instances that the infeasible tier accepts within its rounding
 bound, ENUM_EPS eps (1 + cond(A_SF) + cond(A_RF) + |lam|_1)
 (`qp._infeasible_rows`), and would not accept within ENUM_EPS eps alone
-(those went to the active-set method): their count, their |lam|_1, and how
+(which sends them to the active-set method): their count, their |lam|_1, and how
 far the tier's answer and the active-set method's are from float64's.
 """
 
