@@ -304,10 +304,14 @@ def least_slack_conditioned(A, b, lo, hi):
                                          jnp.where(H[i], -g, g) / size))
     # The vertices: mu = the violations there; only the box signs to check.
     at_hi = np.array(list(itertools.product((False, True), repeat=m)), bool)
-    V = jnp.where(jnp.asarray(at_hi), hi, lo)
-    mu_v = jnp.maximum(-(V @ A.T + b), 0.0)
-    g = mu_v @ A
-    size = mu_v @ jnp.abs(A) + tiny
+    # Written out over the <= 4 rows and coordinates, as the candidates are:
+    # under vmap, small matrix products become batched dots, which cost more
+    # here than the elementwise sums.
+    V = [jnp.where(jnp.asarray(at_hi[:, i]), hi[i], lo[i]) for i in range(m)]
+    mu_v = jnp.stack([jnp.maximum(-(_dot(a[j], V) + b[j]), 0.0) for j in range(k)], -1)
+    g = jnp.stack([sum(mu_v[:, j] * a[j][i] for j in range(k)) for i in range(m)], -1)
+    size = jnp.stack([sum(mu_v[:, j] * jnp.abs(a[j][i]) for j in range(k))
+                      for i in range(m)], -1) + tiny
     res_v = jnp.max(jnp.where(jnp.asarray(at_hi), -g, g) / size, axis=1)
     mu = jnp.concatenate([mu_v, jnp.stack(mu, -1)])
     res = jnp.concatenate([jnp.maximum(res_v, 0.0), res])
