@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 from dsrl_jax.envs.base import components_mask
@@ -67,3 +68,48 @@ def normalized(grad: jax.Array) -> jax.Array:
 def projected_step(omega, direction, center, rho, step):
     """``Proj_B(w + step * direction)`` (paper eq. GAupdate's update)."""
     return project_ball(omega + step * direction, center, rho)
+
+
+def sphere_directions(state_size: int, dims: tuple[int, ...], count: int = 16) -> jax.Array:
+    """``count`` unit vectors (count, n) spanning the components ``dims``: a
+    ring for two components, a Fibonacci sphere (near-uniform, deterministic)
+    for three, fixed random unit vectors beyond; +-1 for one (two vectors)."""
+    if count < 1:
+        raise ValueError(f"need at least one direction, got {count}")
+    d = len(dims)
+    if d == 1:
+        local = np.array([[1.0], [-1.0]])
+    elif d == 2:
+        ang = 2 * np.pi * np.arange(count) / count
+        local = np.stack([np.cos(ang), np.sin(ang)], axis=1)
+    elif d == 3:
+        i = np.arange(count) + 0.5
+        z = 1 - 2 * i / count
+        phi = np.pi * (1 + 5**0.5) * i
+        r = np.sqrt(1 - z**2)
+        local = np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+    else:
+        local = np.random.default_rng(0).normal(size=(count, d))
+        local /= np.linalg.norm(local, axis=1, keepdims=True)
+    out = np.zeros((local.shape[0], state_size))
+    out[:, list(dims)] = local
+    return jnp.asarray(out, jnp.float32)
+
+
+def random_rotation(key: jax.Array, d: int) -> jax.Array:
+    """A uniformly random (Haar) rotation or reflection of R^d: the QR factor of
+    a Gaussian matrix, its columns' signs fixed by R's diagonal."""
+    q, r = jnp.linalg.qr(jax.random.normal(key, (d, d)))
+    return q * jnp.sign(jnp.diagonal(r))[None, :]
+
+
+def rotated_directions(key: jax.Array, state_size: int, dims: tuple[int, ...],
+                       count: int) -> jax.Array:
+    """``sphere_directions`` turned by one random rotation of the ``dims``
+    components: spread over the sphere like the fixed set (no cap of it left
+    empty, as independent draws can leave one), and every direction reachable."""
+    base = sphere_directions(state_size, dims, count)
+    base = jnp.resize(base, (count, state_size))  # one component's +-1, cycled to count
+    idx = jnp.asarray(dims)
+    local = base[:, idx] @ random_rotation(key, len(dims)).T
+    return jnp.zeros_like(base).at[:, idx].set(local)

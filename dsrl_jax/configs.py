@@ -23,7 +23,7 @@ from dsrl_jax.validate import check_fields
 # migrated step by step where ``MIGRATIONS`` says what the newer fields meant
 # under the older code; any other version is refused (its run was made by
 # other code), never silently reinterpreted.
-SCHEMA_VERSION = 5
+SCHEMA_VERSION = 6
 
 
 def _from_schema_2(data: dict) -> dict:
@@ -49,14 +49,20 @@ def _from_schema_4(data: dict) -> dict:
     return {**data, "train_shift": 0.0}
 
 
+def _from_schema_5(data: dict) -> dict:
+    """Schema 6 added ``omega_shifts``, read by the margin objective only, which
+    no older run learned by: the default (16) changes nothing there."""
+    return {**data, "omega_shifts": 16}
+
+
 # version -> the function that turns a stored dict of that version into the next.
-MIGRATIONS = {2: _from_schema_2, 3: _from_schema_3, 4: _from_schema_4}
+MIGRATIONS = {2: _from_schema_2, 3: _from_schema_3, 4: _from_schema_4, 5: _from_schema_5}
 # A replay buffer larger than this per seed is refused before compiling, with
 # its size in the message, rather than failing in the allocator.
 MAX_BUFFER_GIB = 8
 # The names of omega's ascent objectives; dro.OBJECTIVES implements each
 # (dro depends on this module, so the names live here).
-OMEGA_OBJECTIVES = ("return", "slack", "critic")
+OMEGA_OBJECTIVES = ("return", "slack", "critic", "margin")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,12 +82,18 @@ class Config:
         omega_lr: ascent step alpha of paper eq. GAupdate (units of w when
             ``omega_normalize``); must be > 0.
         omega_steps: ascent steps at the end of each episode (dsrl only).
-        omega_samples: prior samples w0 (from the buffer) per ascent step.
+        omega_samples: prior samples w0 (from the buffer) per ascent step of
+            ``return``: its rollouts.
         omega_objective: what the ascent maximises, a key of
             ``dro.OBJECTIVES``: ``return`` (the paper's eq. loss),
-            ``slack`` (the shield's correction over replay states) or
-            ``critic`` (the critic's value of the shielded action there).
+            ``slack`` (the shield's correction over replay states),
+            ``critic`` (the critic's value of the shielded action there) or
+            ``margin`` (the soft-min barrier value of shielded rollouts whose
+            plants are shifted by rho in directions spread over the sphere).
         omega_states: replay states per ascent step of ``slack`` and ``critic``.
+        omega_shifts: shifted plants per ascent step of ``margin``: its
+            rollouts, one per direction of a randomly turned set spread over
+            the sphere of radius rho (``ball.rotated_directions``).
         omega_cvar: the share beta in (0, 1] of those states that ``slack``
             averages over, those the shield corrects most (CVaR_beta,
             ``dro.upper_tail_mean``); 1 is the plain mean. ``slack`` only.
@@ -110,6 +122,7 @@ class Config:
     omega_objective: str = "return"
     omega_states: int = 256
     omega_cvar: float = 1.0
+    omega_shifts: int = 16
     omega_normalize: bool = True
     eval_episodes: int = 1
     train_shift: float = 0.0
@@ -128,7 +141,7 @@ class Config:
             raise ValueError(f"unknown omega_objective {self.omega_objective!r}; valid: "
                              f"{', '.join(OMEGA_OBJECTIVES)}")
         for name in ("episodes", "chunk_episodes", "buffer_capacity", "omega_samples",
-                     "omega_states", "eval_episodes"):
+                     "omega_states", "omega_shifts", "eval_episodes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)}")
         if not 0.0 < self.omega_cvar <= 1.0:

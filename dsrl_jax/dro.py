@@ -38,9 +38,17 @@ from dsrl_jax.buffer import buffer_sample
 from dsrl_jax.learner.networks import make_networks
 from dsrl_jax.policy import make_actor
 
+# The margin objective's soft-min temperature, in units of h. A trajectory that
+# ends resting near the goal spends most of its steps at one barrier value h_g;
+# its closest approach h_c < h_g must outweigh those T steps in the soft-min,
+# exp(-h_c / t) >> T exp(-h_g / t), i.e. t << (h_g - h_c) / log T: with gaps of
+# 0.1 (in h) between the closest approach and the resting value, and T = 200,
+# t = 0.01 leaves the resting steps a weight of 200 e^-10 < 1%.
+MARGIN_TEMPERATURE = 0.01
+
 __all__ = ["OBJECTIVES", "WorstCase", "ascent_step", "critic_loss", "make_worst_case",
-           "project_ball", "return_loss", "sample_in_ball", "slack_loss", "tail_count",
-           "upper_tail_mean"]
+           "project_ball", "return_loss", "sample_in_ball", "shifted_margin", "slack_loss",
+           "tail_count", "upper_tail_mean"]
 
 
 def ascent_step(omega, grad, center, rho, lr, normalize: bool = True):
@@ -132,10 +140,34 @@ def critic_loss(env, actor, q_value, shield_params, omega, xs, obs):
     return -jnp.mean(jax.vmap(one)(xs, obs))
 
 
+def shifted_margin(env, actor, shield_params, omega, x0s, omega0s, shifts,
+                   temperature: float = MARGIN_TEMPERATURE):
+    """The shielded plant's safety margin under shifted plants: a soft-min over
+    rollouts i of the soft-min over steps of the barriers, where rollout i's
+    plant is ``omega0s[i] + shifts[i]`` and the shield's rows assume ``omega``.
+
+    Maximised over omega in the ball with shifts of size rho in many
+    directions, it picks the one belief whose shield keeps the most threatened
+    of those plants furthest from the barrier: the ball's worst case for
+    safety enters as the plants' shifts (the inner infimum, sampled), and
+    omega is the single-level answer to it. ``temperature`` (units of h)
+    smooths both minima so every rollout and step near the minimum gets
+    gradient; the soft-min is below the minimum by at most
+    ``temperature * log(count)``. Differentiable in omega through the rollout
+    scan and the QP's implicit gradient.
+    """
+
+    def one(x0, w0, shift):
+        traj = rollout.rollout(env, actor, x0, w0 + shift, omega, shield_params)
+        return rollout.soft_min(traj.barriers, temperature)
+
+    return rollout.soft_min(jax.vmap(one)(x0s, omega0s, shifts), temperature)
+
+
 class Context(NamedTuple):
     """What an objective may read: the run's config and env, the shield (with
     the run's traced gains and radius), the learner's state, the replay
-    buffer and a PRNG key."""
+    buffer, a PRNG key and the ball's (traced) radius."""
 
     config: object
     env: object
@@ -143,6 +175,7 @@ class Context(NamedTuple):
     learner: object
     buffer: object
     key: jax.Array
+    rho: jax.Array | float = 0.0
 
 
 def _return_objective(omega, ctx: Context):
@@ -164,6 +197,22 @@ def _slack_objective(omega, ctx: Context):
                       cfg.omega_cvar)
 
 
+def _margin_objective(omega, ctx: Context):
+    """``shifted_margin`` from ``omega_shifts`` fresh initial states and prior
+    draws from the buffer, the plants shifted by rho in ``omega_shifts``
+    directions spread over the sphere of the env's ``shift_dims``, randomly
+    turned at every step (``ball.rotated_directions``)."""
+    cfg, env = ctx.config, ctx.env
+    count = cfg.omega_shifts
+    k_x, k_w, k_d = jax.random.split(ctx.key, 3)
+    x0s = jax.vmap(env.sample_initial_state)(jax.random.split(k_x, count))
+    omega0s = buffer_sample(ctx.buffer, k_w, count).omega0
+    shifts = ctx.rho * ball.rotated_directions(k_d, env.state_size, env.config.shift_dims,
+                                               count).astype(omega0s.dtype)
+    actor = make_actor(cfg, ctx.learner.actor_params)
+    return shifted_margin(env, actor, ctx.shield_params, omega, x0s, omega0s, shifts)
+
+
 def _critic_objective(omega, ctx: Context):
     """``critic_loss`` at ``omega_states`` replay states under the current
     actor, with the pessimistic (min over heads) value of the learner's critic."""
@@ -181,7 +230,7 @@ def _critic_objective(omega, ctx: Context):
 
 
 OBJECTIVES = {"return": _return_objective, "slack": _slack_objective,
-              "critic": _critic_objective}
+              "critic": _critic_objective, "margin": _margin_objective}
 
 
 class WorstCase(NamedTuple):
@@ -214,7 +263,7 @@ def make_worst_case(config, env) -> WorstCase:
         rho, params = hyper.rho, hyper.shield_params(config.shield)
 
         def body(omega, k):
-            ctx = Context(config, env, params, learner_state, buffer, k)
+            ctx = Context(config, env, params, learner_state, buffer, k, rho)
             loss, grad = jax.value_and_grad(loss_fn)(omega, ctx)
             # Ascent within the ambiguity set's components only; `where`, not a
             # product, so a component outside the set cannot leak a NaN in.

@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dsrl_jax import hyper, rollout
+from dsrl_jax import ball, hyper, rollout
 from dsrl_jax.policy import load_policy
 
 SHIFTS = ("nominal", "adversarial", "random", "beyond", "refined")
@@ -36,33 +36,13 @@ SHIFTS = ("nominal", "adversarial", "random", "beyond", "refined")
 # in units of the shift size, about 14 degrees at first, shrinking so the
 # last steps resolve well below the 64-point grid's ~25 degree spacing).
 REFINE_DIRECTIONS, REFINE_STEPS, REFINE_STEP, REFINE_DECAY = 64, 24, 0.25, 0.88
-# Soft-min temperature in units of h: a smooth stand-in for min_t h_t whose
-# gradient still reaches the steps near the minimum.
-SOFTMIN_TEMPERATURE = 0.05
+SOFTMIN_TEMPERATURE = rollout.SOFTMIN_TEMPERATURE
 
 
 def shift_directions(state_size: int, dims: tuple[int, ...], count: int = 16) -> jax.Array:
-    """``count`` unit vectors (count, n) spanning the components ``dims``."""
-    if count < 1:
-        raise ValueError(f"need at least one direction, got {count}")
-    d = len(dims)
-    if d == 1:
-        local = np.array([[1.0], [-1.0]])
-    elif d == 2:
-        ang = 2 * np.pi * np.arange(count) / count
-        local = np.stack([np.cos(ang), np.sin(ang)], axis=1)
-    elif d == 3:  # Fibonacci sphere: near-uniform, deterministic
-        i = np.arange(count) + 0.5
-        z = 1 - 2 * i / count
-        phi = np.pi * (1 + 5**0.5) * i
-        r = np.sqrt(1 - z**2)
-        local = np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
-    else:
-        local = np.random.default_rng(0).normal(size=(count, d))
-        local /= np.linalg.norm(local, axis=1, keepdims=True)
-    out = np.zeros((local.shape[0], state_size))
-    out[:, list(dims)] = local
-    return jnp.asarray(out, jnp.float32)
+    """``count`` unit vectors (count, n) spanning the components ``dims``
+    (``ball.sphere_directions``)."""
+    return ball.sphere_directions(state_size, dims, count)
 
 
 def _episode_metrics(env, policy_fn, omega_hat, params, x0, w):
@@ -129,8 +109,8 @@ def _rollouts(policy, seed: int, shifts: jax.Array, keys: jax.Array):
 
 
 def soft_min(h: jax.Array, temperature: float = SOFTMIN_TEMPERATURE) -> jax.Array:
-    """``-t log sum exp(-h / t)``: below min h by at most t log(size), smooth."""
-    return -temperature * jax.nn.logsumexp(-jnp.ravel(h) / temperature)
+    """``rollout.soft_min`` at the refined adversary's temperature."""
+    return rollout.soft_min(h, temperature)
 
 
 def _refine_fn(policy):

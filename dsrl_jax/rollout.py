@@ -92,3 +92,15 @@ def reached_goal(env, states: jax.Array) -> jax.Array:
     never succeeds.
     """
     return jnp.min(jax.vmap(env.goal_distance)(states)) <= env.config.goal_tolerance
+
+
+# Soft-min temperature in units of h: a smooth stand-in for min_t h_t whose
+# gradient still reaches the steps near the minimum (the refined adversary's
+# and the margin objective's).
+SOFTMIN_TEMPERATURE = 0.05
+
+
+def soft_min(values: jax.Array, temperature=SOFTMIN_TEMPERATURE) -> jax.Array:
+    """``-t log sum exp(-v / t)`` over every element: below min v by at most
+    ``t log(size)``, and smooth (its gradient reaches every value near the minimum)."""
+    return -temperature * jax.nn.logsumexp(-jnp.ravel(values) / temperature)

@@ -168,11 +168,14 @@ def test_a_stored_config_matches_only_its_own_schema_and_fields():
 def test_older_schemas_migrate_to_what_their_fields_meant():
     """A schema-2 config (before cone_nappes, the omega objectives and CVaR)
     reads as the double cone, the return objective and the plain mean; a
-    schema-3 one as the plain mean; a schema-4 one trained on the prior alone."""
+    schema-3 one as the plain mean; a schema-4 one trained on the prior alone;
+    a schema-5 one (before the margin objective) with the default shift count."""
     from dsrl_jax.experiment import compare
 
     now = compare.same_form(configs.get("quad").override(**{"env.cone_nappes": 2}))
-    v4 = {k: v for k, v in now.items() if k != "train_shift"} | {"schema": 4}
+    v5 = {k: v for k, v in now.items() if k != "omega_shifts"} | {"schema": 5}
+    assert compare.saved_form(v5) == now
+    v4 = {k: v for k, v in v5.items() if k != "train_shift"} | {"schema": 4}
     assert compare.saved_form(v4) == now  # trained on the prior alone
     v3 = {k: v for k, v in v4.items() if k != "omega_cvar"} | {"schema": 3}
     assert compare.saved_form(v3) == now

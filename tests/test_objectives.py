@@ -187,3 +187,84 @@ def test_omega_cvar_is_a_share_of_the_slack_objective_only():
             base.override(omega_objective="slack", omega_cvar=bad)
     with pytest.raises(ValueError, match="slack objective only"):
         base.override(omega_objective="critic", omega_cvar=0.5)
+
+
+def _probe_margin_closed_form(cfg, x0s, w0s, shifts, w_hat, t):
+    """The probe's shielded rollouts written out in float64: the row is
+    u <= kappa h - w_hat, so a full push becomes u = max(-1, min(1, kappa h -
+    w_hat)) (the least violation at -1 when the row and the box miss each
+    other), the exact step h+ = h - dt (u + w), and the nested soft-min of
+    ``dro.shifted_margin``."""
+    env = cfg.make_env().config
+
+    def soft_min(v):
+        v = np.asarray(v, np.float64)
+        return -t * (np.log(np.sum(np.exp(-(v - v.min()) / t))) - v.min() / t)
+
+    inner = []
+    for x0, w0, s in zip(x0s, w0s, shifts, strict=True):
+        h, w, hs = env.wall - x0, w0 + s, [env.wall - x0]
+        for _ in range(env.horizon):
+            u = max(-1.0, min(1.0, cfg.kappa * h - w_hat))
+            h = h - env.dt * (u + w)
+            hs.append(h)
+        inner.append(soft_min(hs))
+    return soft_min(inner)
+
+
+def test_margin_on_the_probe_is_its_closed_form_and_peaks_at_c_plus_rho():
+    """The margin under plants pushed by +-rho, for a policy that pushes into
+    the wall: the shield holds the car where kappa h = w_hat - w, so the plant
+    pushed by +rho comes closest, to h = (w_hat - c - rho) / kappa, and the
+    margin grows with w_hat: its maximiser over the ball is c + rho, the belief
+    that covers the worst plant, where no rollout crosses h = 0."""
+    cfg = configs.get("probe").override(shield="dsrl", omega_objective="margin")
+    env = cfg.make_env()
+    x0s = np.array([-0.2, 0.0, 0.1, 0.2])
+    w0s = np.zeros(4)
+    shifts = cfg.rho * np.array([1.0, -1.0, 1.0, -1.0])
+    push = lambda obs: jnp.ones(1)  # noqa: E731 - the unshielded optimum: full push
+    margin = jax.jit(jax.vmap(lambda om: dro.shifted_margin(
+        env, push, cfg.shield_params, om, jnp.asarray(x0s)[:, None], jnp.asarray(w0s)[:, None],
+        jnp.asarray(shifts)[:, None])))
+    omegas = np.linspace(-cfg.rho, cfg.rho, 13)
+    values = np.asarray(margin(jnp.asarray(omegas, jnp.float32)[:, None]))
+    want = [_probe_margin_closed_form(cfg, x0s, w0s, shifts, w, dro.MARGIN_TEMPERATURE)
+            for w in omegas]
+    # float32 steps on O(1) numbers, 40 of them (each step's rounding of h adds
+    # at most a few eps, and the contraction 1 - kappa dt < 1 does not grow
+    # it); the soft-min's weights sum to one, so it carries no more than that.
+    np.testing.assert_allclose(values, want, rtol=0,
+                               atol=4 * env.horizon * np.finfo(np.float32).eps)
+    assert np.all(np.diff(values) >= 0) and np.argmax(values) == len(omegas) - 1
+    # At c + rho the worst plant is covered: the closest approach is >= 0 (the
+    # soft-min is below it by at most t log(4 * 41)).
+    t, count = dro.MARGIN_TEMPERATURE, 4 * (env.horizon + 1)
+    assert values[-1] + t * np.log(count) >= 0 > values[0]
+
+
+def test_margin_gradient_matches_finite_differences_float64():
+    """d margin / d omega through 40 shielded steps (the QP's implicit
+    gradient, the scan, the nested soft-min) against central differences on
+    the probe in float64, at beliefs where the row binds and no active set
+    changes within the difference's step (the starts avoid kappa h0 - w_hat = 1,
+    where the row passes through the full push and is weakly active)."""
+    cfg = configs.get("probe").override(shield="dsrl", omega_objective="margin")
+    cfg = configs.get("probe").override(shield="dsrl", omega_objective="margin")
+    env = cfg.make_env()
+    with jax.enable_x64(True):
+        x0s = jnp.asarray([[-0.23], [0.02], [0.15]], jnp.float64)
+        w0s = jnp.zeros((3, 1), jnp.float64)
+        shifts = cfg.rho * jnp.asarray([[1.0], [-1.0], [0.5]], jnp.float64)
+        push = lambda obs: jnp.ones(1, jnp.float64)  # noqa: E731
+        f = jax.jit(lambda om: dro.shifted_margin(env, push, cfg.shield_params, om, x0s, w0s,
+                                                  shifts))
+        step = 1e-6
+        for w in (-0.1, 0.05, 0.2):
+            om = jnp.asarray([w], jnp.float64)
+            grad = float(jax.grad(f)(om)[0])
+            fd = float((f(om + step) - f(om - step)) / (2 * step))
+            # Central differences: truncation O(step^2 |f'''|) and rounding
+            # O(eps |f| / step) ~ 1e-10 here; the soft-min's curvature is 1 / t.
+            assert abs(grad - fd) <= 1e-6 * max(1.0, abs(fd)), (w, grad, fd)
+            assert grad > 0

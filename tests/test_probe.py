@@ -18,7 +18,7 @@ SEEDS = 2
 def trained():
     out = {}
     for name, mode, objective in (("nominal", "nominal", "return"), ("dsrl", "dsrl", "return"),
-                                  ("slack", "dsrl", "slack")):
+                                  ("slack", "dsrl", "slack"), ("margin", "dsrl", "margin")):
         cfg = configs.get("probe").override(shield=mode, omega_objective=objective)
         state, metrics = jax.jit(jax.vmap(make_train(cfg)))(runner.seed_keys(0, SEEDS))
         out[name] = (cfg, state, jax.device_get(metrics))
@@ -63,7 +63,7 @@ def test_the_shields_correction_grows_with_the_assumed_push_to_its_closed_form()
     assert np.all(np.diff(values) >= 0) and values[-1] > values[0]
 
 
-@pytest.mark.parametrize("name", ["dsrl", "slack"])
+@pytest.mark.parametrize("name", ["dsrl", "slack", "margin"])
 def test_omega_reaches_the_analytic_worst_case(trained, name):
     cfg, state, metrics = trained[name]
     center = cfg.make_env().disturbance_mean

@@ -1,0 +1,104 @@
+"""Is there one shield belief that keeps a trained policy safe? A scan of omega.
+
+A ``dsrl`` shield assumes one disturbance omega for every state. For each seed
+of a run folder this replays the evaluation's episodes with the seed's actor
+behind the plain rows (``nominal``'s, which take omega as given) for every
+belief of a grid over the ambiguity ball (its centre, and directions on the
+spheres of radius rho and rho / 2 around it, plus the seed's learned omega),
+each under the worst of the 16 mean shifts of size rho of the ``adversarial``
+protocol (the same directions and episodes) and without a shift.
+
+A belief is safe for a seed when no episode violates under any of the 16
+shifts. If a safe belief that also reaches the goal exists, an objective that
+finds it could make one omega distributionally safe for that policy; if none
+exists, no constant omega can, and the policy's share of the safety (or a
+state-dependent belief, ``robust``) is what remains.
+
+Run: .venv/bin/python -m experiments.diagnose_belief --run runs/quad-slack
+Writes <run>/diagnose_belief.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dsrl_jax import evaluate as ev
+from dsrl_jax import load_policy
+
+EPISODES = 32
+BELIEF_DIRECTIONS = 48  # per sphere: ~30 degrees apart on a 3-sphere's surface
+
+
+def beliefs(env) -> np.ndarray:
+    """(B, n) beliefs: the centre, then BELIEF_DIRECTIONS directions at rho and at rho / 2."""
+    center = np.asarray(env.disturbance_mean, np.float32)
+    dims = env.config.ambiguity_dims or env.config.shift_dims
+    dirs = np.asarray(ev.shift_directions(env.state_size, tuple(dims), BELIEF_DIRECTIONS))
+    rho = env.config.shift_size
+    return np.concatenate([center[None], center + rho * dirs, center + 0.5 * rho * dirs])
+
+
+def scan_seed(policy, seed: int, candidates: np.ndarray) -> list[dict]:
+    """Worst-of-16 violation rate, its min h and the unshifted success per belief."""
+    env = policy.env
+    rho = env.config.shift_size
+    dirs = ev.shift_directions(env.state_size, env.config.shift_dims, 16)
+    shifts = jnp.concatenate([jnp.zeros((1, env.state_size)), rho * dirs])
+    keys = jax.random.split(ev.eval_key(), EPISODES)
+    shifts_all = jnp.repeat(shifts, EPISODES, axis=0)
+    keys_all = jnp.tile(keys, (shifts.shape[0], 1))
+    fn = ev._episode_fn(policy)
+    rows = []
+    for omega in candidates:
+        m = jax.device_get(fn(policy.seed_params(seed), jnp.asarray(omega), shifts_all, keys_all))
+        viol = np.asarray(m["violation"]).reshape(shifts.shape[0], EPISODES).mean(axis=1)
+        min_h = np.asarray(m["min_h"]).reshape(shifts.shape[0], EPISODES).min(axis=1)
+        succ = np.asarray(m["success"]).reshape(shifts.shape[0], EPISODES).mean(axis=1)
+        worst = 1 + int(np.lexsort((min_h[1:], -viol[1:]))[0])
+        rows.append({"omega": np.asarray(omega).tolist(),
+                     "worst_violation_rate": float(viol[worst]),
+                     "worst_min_h": float(min_h[1:].min()),
+                     "success_unshifted": float(succ[0]),
+                     "success_worst_shift": float(succ[worst]),
+                     "success_min_over_shifts": float(succ[1:].min())})
+    return rows
+
+
+def diagnose(run_dir: Path) -> dict:
+    loaded = load_policy(run_dir)
+    policy = loaded.with_shield("nominal")  # the plain rows, omega passed per call
+    grid = beliefs(policy.env)
+    out = []
+    for seed in range(policy.num_seeds):
+        learned = np.asarray(loaded.omega[seed], np.float32)
+        rows = scan_seed(policy, seed, np.concatenate([learned[None], grid]))
+        own, scan = rows[0], rows[1:]
+        safe = [r for r in scan if r["worst_violation_rate"] == 0.0]
+        best = max(safe or scan, key=lambda r: (-r["worst_violation_rate"],
+                                                r["success_unshifted"] + r["success_worst_shift"],
+                                                r["worst_min_h"]))
+        out.append({"seed": seed, "learned": own, "safe_beliefs": len(safe),
+                    "beliefs": len(scan), "best": best, "scan": scan})
+        print(f"seed {seed}: learned omega {np.round(learned, 3).tolist()} worst-of-16 "
+              f"violations {own['worst_violation_rate']:.0%}, "
+              f"success {own['success_unshifted']:.0%}"
+              f" / {own['success_worst_shift']:.0%}; safe beliefs {len(safe)} of {len(scan)}; "
+              f"best {np.round(best['omega'], 3).tolist()}: {best['worst_violation_rate']:.0%}, "
+              f"success {best['success_unshifted']:.0%} / {best['success_min_over_shifts']:.0%} "
+              f"(no shift / worst over shifts)", flush=True)
+    result = {"run": str(run_dir), "env": policy.config.env, "episodes": EPISODES,
+              "rho": policy.env.config.shift_size, "seeds": out}
+    (Path(run_dir) / "diagnose_belief.json").write_text(json.dumps(result, indent=2))
+    return result
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--run", type=Path, required=True)
+    diagnose(parser.parse_args().run)
