@@ -51,8 +51,8 @@ def _from_schema_4(data: dict) -> dict:
 
 def _from_schema_5(data: dict) -> dict:
     """Schema 6 added ``omega_shifts``, read by the margin objective only, which
-    no older run learned by: the default (16) changes nothing there."""
-    return {**data, "omega_shifts": 16}
+    no older run learned by: the default (32) changes nothing there."""
+    return {**data, "omega_shifts": 32}
 
 
 # version -> the function that turns a stored dict of that version into the next.
@@ -122,7 +122,7 @@ class Config:
     omega_objective: str = "return"
     omega_states: int = 256
     omega_cvar: float = 1.0
-    omega_shifts: int = 16
+    omega_shifts: int = 32
     omega_normalize: bool = True
     eval_episodes: int = 1
     train_shift: float = 0.0

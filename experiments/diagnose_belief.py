@@ -9,10 +9,16 @@ each under the worst of the 16 mean shifts of size rho of the ``adversarial``
 protocol (the same directions and episodes) and without a shift.
 
 A belief is safe for a seed when no episode violates under any of the 16
-shifts. If a safe belief that also reaches the goal exists, an objective that
-finds it could make one omega distributionally safe for that policy; if none
-exists, no constant omega can, and the policy's share of the safety (or a
-state-dependent belief, ``robust``) is what remains.
+shifts. For the learned and the best belief it also gives the margin
+objective's value (``dro.shifted_margin``) on one fixed sample, 8 of the
+evaluation's episodes under each of 32 shifts of size rho: whether the
+objective ranks the safe belief above the learned one (the ascent stopped
+short) or not (the objective itself misleads).
+
+If a safe belief that also reaches the goal exists, an objective that finds it
+could make one omega distributionally safe for that policy; if none exists, no
+constant omega can, and the policy's share of the safety (or a state-dependent
+belief, ``robust``) is what remains.
 
 Run: .venv/bin/python -m experiments.diagnose_belief --run runs/quad-slack
 Writes <run>/diagnose_belief.json.
@@ -28,8 +34,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dsrl_jax import dro, load_policy, rollout
 from dsrl_jax import evaluate as ev
-from dsrl_jax import load_policy
 
 EPISODES = 32
 BELIEF_DIRECTIONS = 48  # per sphere: ~30 degrees apart on a 3-sphere's surface
@@ -70,6 +76,23 @@ def scan_seed(policy, seed: int, candidates: np.ndarray) -> list[dict]:
     return rows
 
 
+def _soft_min_metrics(env, policy_fn, omega_hat, params, x0, w):
+    traj = rollout.rollout(env, policy_fn, x0, w, omega_hat, params)
+    return {"soft_min": rollout.soft_min(traj.barriers, dro.MARGIN_TEMPERATURE)}
+
+
+def margin_value(policy, seed: int, omega, episodes: int = 8, directions: int = 32) -> float:
+    """``dro.shifted_margin``'s value for ``omega`` on a fixed sample: ``episodes``
+    of the evaluation's episodes under each of ``directions`` shifts of size rho."""
+    env = policy.env
+    dirs = ev.shift_directions(env.state_size, env.config.shift_dims, directions)
+    shifts = jnp.repeat(env.config.shift_size * dirs, episodes, axis=0)
+    keys = jnp.tile(jax.random.split(ev.eval_key(), episodes), (dirs.shape[0], 1))
+    m = ev._episode_fn(policy, _soft_min_metrics)(policy.seed_params(seed), jnp.asarray(omega),
+                                                  shifts, keys)
+    return float(rollout.soft_min(m["soft_min"], dro.MARGIN_TEMPERATURE))
+
+
 def diagnose(run_dir: Path) -> dict:
     loaded = load_policy(run_dir)
     policy = loaded.with_shield("nominal")  # the plain rows, omega passed per call
@@ -83,15 +106,19 @@ def diagnose(run_dir: Path) -> dict:
         best = max(safe or scan, key=lambda r: (-r["worst_violation_rate"],
                                                 r["success_unshifted"] + r["success_worst_shift"],
                                                 r["worst_min_h"]))
+        margins = {"learned": margin_value(policy, seed, learned),
+                   "best": margin_value(policy, seed, np.asarray(best["omega"], np.float32))}
         out.append({"seed": seed, "learned": own, "safe_beliefs": len(safe),
-                    "beliefs": len(scan), "best": best, "scan": scan})
+                    "beliefs": len(scan), "best": best, "margin_objective": margins,
+                    "scan": scan})
         print(f"seed {seed}: learned omega {np.round(learned, 3).tolist()} worst-of-16 "
               f"violations {own['worst_violation_rate']:.0%}, "
               f"success {own['success_unshifted']:.0%}"
               f" / {own['success_worst_shift']:.0%}; safe beliefs {len(safe)} of {len(scan)}; "
               f"best {np.round(best['omega'], 3).tolist()}: {best['worst_violation_rate']:.0%}, "
               f"success {best['success_unshifted']:.0%} / {best['success_min_over_shifts']:.0%} "
-              f"(no shift / worst over shifts)", flush=True)
+              f"(no shift / worst over shifts); margin objective {margins['learned']:.3f} "
+              f"at the learned omega, {margins['best']:.3f} at the best", flush=True)
     result = {"run": str(run_dir), "env": policy.config.env, "episodes": EPISODES,
               "rho": policy.env.config.shift_size, "seeds": out}
     (Path(run_dir) / "diagnose_belief.json").write_text(json.dumps(result, indent=2))

@@ -54,6 +54,31 @@ def test_sample_in_ball_respects_dims():
     assert np.linalg.norm(pts, axis=1).max() > 0.38
 
 
+@pytest.mark.parametrize("dims, count", [((0,), 4), ((0, 1), 8), ((3, 4, 5), 16)])
+def test_rotated_directions_are_the_fixed_set_turned_by_one_rotation(dims, count):
+    """The margin objective's shift directions: unit vectors on ``dims`` only,
+    whose Gram matrix is the fixed set's (an orthogonal map keeps every inner
+    product, to float32 rounding of O(1) sums), turned differently per key, so
+    over many keys they cover the sphere (mean direction near 0)."""
+    from dsrl_jax import ball
+
+    n = 6
+    base = np.asarray(ball.sphere_directions(n, dims, count), np.float64)
+    base = np.resize(base, (count, n))
+    fn = jax.jit(jax.vmap(lambda k: ball.rotated_directions(k, n, dims, count)))
+    sets = np.asarray(fn(jax.random.split(jax.random.PRNGKey(3), 200)), np.float64)
+    others = [i for i in range(n) if i not in dims]
+    assert sets.shape == (200, count, n) and np.all(sets[..., others] == 0)
+    np.testing.assert_allclose(np.linalg.norm(sets, axis=-1), 1.0, atol=1e-6)
+    gram = base @ base.T
+    for d in sets[:10]:
+        np.testing.assert_allclose(d @ d.T, gram, atol=1e-6)
+    assert len({tuple(np.round(d.ravel(), 5)) for d in sets}) > 1
+    # 200 sets' first directions: their mean has norm ~ 1 / sqrt(200) for
+    # uniform draws; 0.25 is 3.5 of those standard errors.
+    assert np.linalg.norm(sets[:, 0].mean(axis=0)) < 0.25
+
+
 def test_robust_rows_equal_brute_force_minimum_for_degree_one():
     env = envs.make("dubins1")
     rng = np.random.default_rng(0)
