@@ -12,7 +12,7 @@ EPISODES_ARG = $(if $(EPISODES),--episodes $(EPISODES),)
 OUT_ARG = $(if $(OUT),--out $(OUT),)
 GRID_ARG = $(if $(GRID),--grid $(GRID),)
 
-.PHONY: install test test-slow lint bench bench-qp bench-train bench-grid bench-startup train sweep compare evaluate reproduce
+.PHONY: install test test-slow lint bench bench-qp bench-train bench-grid bench-startup bench-objectives train sweep compare evaluate reproduce
 
 install:
 	python3 -m venv .venv
@@ -42,7 +42,7 @@ train:
 sweep:
 	$(PY) -m dsrl_jax sweep --env $(ENV) --shield $(SHIELD) --seeds $(SEEDS) $(EPISODES_ARG) $(OUT_ARG) $(GRID_ARG)
 
-bench: bench-qp bench-train bench-grid bench-startup
+bench: bench-qp bench-train bench-grid bench-startup bench-objectives
 
 bench-qp:
 	$(PY) -m benchmarks.bench_qp --out docs/benchmarks.md
@@ -55,6 +55,9 @@ bench-grid:
 
 bench-startup:
 	$(PY) -m benchmarks.bench_startup --out docs/benchmarks.md
+
+bench-objectives:
+	$(PY) -m benchmarks.bench_objectives --out docs/benchmarks.md
 
 compare:
 	$(PY) -m dsrl_jax compare --env $(ENV) --seeds $(COMPARE_SEEDS) --jobs $(COMPARE_JOBS) --out $(if $(OUT),$(OUT),runs/compare-$(ENV)) $(EPISODES_ARG)

@@ -20,8 +20,8 @@ could make one omega distributionally safe for that policy; if none exists, no
 constant omega can, and the policy's share of the safety (or a state-dependent
 belief, ``robust``) is what remains.
 
-Run: .venv/bin/python -m experiments.diagnose_belief --run runs/quad-slack
-Writes <run>/diagnose_belief.json.
+Run: .venv/bin/python -m experiments.diagnose_belief --run results/quad-added/dsrl-margin
+Writes <run>/diagnose_belief.json, and a copy to ``--out`` when given.
 """
 
 from __future__ import annotations
@@ -93,7 +93,7 @@ def margin_value(policy, seed: int, omega, episodes: int = 8, directions: int = 
     return float(rollout.soft_min(m["soft_min"], dro.MARGIN_TEMPERATURE))
 
 
-def diagnose(run_dir: Path) -> dict:
+def diagnose(run_dir: Path, copy_to: Path | None = None) -> dict:
     loaded = load_policy(run_dir)
     policy = loaded.with_shield("nominal")  # the plain rows, omega passed per call
     grid = beliefs(policy.env)
@@ -121,11 +121,14 @@ def diagnose(run_dir: Path) -> dict:
               f"at the learned omega, {margins['best']:.3f} at the best", flush=True)
     result = {"run": str(run_dir), "env": policy.config.env, "episodes": EPISODES,
               "rho": policy.env.config.shift_size, "seeds": out}
-    (Path(run_dir) / "diagnose_belief.json").write_text(json.dumps(result, indent=2))
+    for path in [Path(run_dir) / "diagnose_belief.json"] + ([copy_to] if copy_to else []):
+        path.write_text(json.dumps(result, indent=2))
     return result
 
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--run", type=Path, required=True)
-    diagnose(parser.parse_args().run)
+    parser.add_argument("--out", type=Path, default=None)
+    args = parser.parse_args()
+    diagnose(args.run, args.out)
