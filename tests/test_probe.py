@@ -107,13 +107,16 @@ def test_the_learned_policy_rests_at_the_shielded_optimum(trained):
         assert float(jnp.min(traj.barriers)) >= 0.0
 
 
-def test_slack_leaves_an_optimistic_start_within_ten_ascent_steps(trained):
+@pytest.mark.parametrize("name", ["slack", "margin"])
+def test_leaves_an_optimistic_start_within_ten_ascent_steps(trained, name):
     """From omega = c - rho, the most optimistic belief (the start that traps
     the return objective when its rollouts never meet the wall), ten of the
     episode-end ascent steps of 0.05 reach the pessimistic half omega >= c
     (six would, if each step moves the full 0.05): the replay states near the
-    wall keep the slack's gradient non-zero there."""
-    cfg, state, _ = trained["slack"]
+    wall keep the slack's gradient non-zero there, and the margin's plant
+    pushed by +rho crosses the wall under that belief, so its gradient is
+    positive (the closed form in tests/test_objectives.py)."""
+    cfg, state, _ = trained[name]
     env = cfg.make_env()
     worst_case = dro.make_worst_case(cfg, env)
     center = env.disturbance_mean
