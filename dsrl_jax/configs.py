@@ -23,7 +23,7 @@ from dsrl_jax.validate import check_fields
 # migrated step by step where ``MIGRATIONS`` says what the newer fields meant
 # under the older code; any other version is refused (its run was made by
 # other code), never silently reinterpreted.
-SCHEMA_VERSION = 6
+SCHEMA_VERSION = 7
 
 
 def _from_schema_2(data: dict) -> dict:
@@ -55,8 +55,19 @@ def _from_schema_5(data: dict) -> dict:
     return {**data, "omega_shifts": 32}
 
 
+def _from_schema_6(data: dict) -> dict:
+    """Schema 7 added ``omega_shift_share``; before, the margin objective took the
+    soft-min over every rollout (0). The other objectives never read it (the
+    default)."""
+    share = 0.0 if data.get("omega_objective") == "margin" else MARGIN_SHARE
+    return {**data, "omega_shift_share": share}
+
+
 # version -> the function that turns a stored dict of that version into the next.
-MIGRATIONS = {2: _from_schema_2, 3: _from_schema_3, 4: _from_schema_4, 5: _from_schema_5}
+MIGRATIONS = {2: _from_schema_2, 3: _from_schema_3, 4: _from_schema_4, 5: _from_schema_5,
+              6: _from_schema_6}
+# The margin objective's default share of its rollouts (``omega_shift_share``).
+MARGIN_SHARE = 0.25
 # A replay buffer larger than this per seed is refused before compiling, with
 # its size in the message, rather than failing in the allocator.
 MAX_BUFFER_GIB = 8
@@ -94,6 +105,11 @@ class Config:
         omega_shifts: shifted plants per ascent step of ``margin``: its
             rollouts, one per direction of a randomly turned set spread over
             the sphere of radius rho (``ball.rotated_directions``).
+        omega_shift_share: the share beta in [0, 1] of those rollouts that
+            ``margin`` averages over, those whose plants come closest to the
+            barrier (CVaR_beta of the rollouts' soft-min barrier values,
+            ``dro.lower_tail_mean``); 0 is the soft-min over every rollout.
+            ``margin`` only.
         omega_cvar: the share beta in (0, 1] of those states that ``slack``
             averages over, those the shield corrects most (CVaR_beta,
             ``dro.upper_tail_mean``); 1 is the plain mean. ``slack`` only.
@@ -123,6 +139,7 @@ class Config:
     omega_states: int = 256
     omega_cvar: float = 1.0
     omega_shifts: int = 32
+    omega_shift_share: float = MARGIN_SHARE
     omega_normalize: bool = True
     eval_episodes: int = 1
     train_shift: float = 0.0
@@ -149,6 +166,11 @@ class Config:
         if self.omega_cvar < 1.0 and self.omega_objective != "slack":
             raise ValueError(f"omega_cvar {self.omega_cvar} applies to the slack objective "
                              f"only, not {self.omega_objective!r}")
+        if not 0.0 <= self.omega_shift_share <= 1.0:
+            raise ValueError(f"omega_shift_share must be in [0, 1], got {self.omega_shift_share}")
+        if self.omega_shift_share != MARGIN_SHARE and self.omega_objective != "margin":
+            raise ValueError(f"omega_shift_share {self.omega_shift_share} applies to the margin "
+                             f"objective only, not {self.omega_objective!r}")
         if not (math.isfinite(self.train_shift) and self.train_shift >= 0):
             raise ValueError(f"train_shift (a share of rho) must be finite and >= 0, got "
                              f"{self.train_shift}")

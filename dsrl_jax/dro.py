@@ -46,9 +46,9 @@ from dsrl_jax.policy import make_actor
 # t = 0.01 leaves the resting steps a weight of 200 e^-10 < 1%.
 MARGIN_TEMPERATURE = 0.01
 
-__all__ = ["OBJECTIVES", "WorstCase", "ascent_step", "critic_loss", "make_worst_case",
-           "project_ball", "return_loss", "sample_in_ball", "shifted_margin", "slack_loss",
-           "tail_count", "upper_tail_mean"]
+__all__ = ["OBJECTIVES", "WorstCase", "ascent_step", "critic_loss", "lower_tail_mean",
+           "make_worst_case", "project_ball", "return_loss", "sample_in_ball", "shifted_margin",
+           "slack_loss", "tail_count", "upper_tail_mean"]
 
 
 def ascent_step(omega, grad, center, rho, lr, normalize: bool = True):
@@ -93,6 +93,12 @@ def upper_tail_mean(values: jax.Array, share: float = 1.0) -> jax.Array:
     if count == values.shape[0]:
         return jnp.mean(values)
     return jnp.mean(jax.lax.top_k(values, count)[0])
+
+
+def lower_tail_mean(values: jax.Array, share: float) -> jax.Array:
+    """The mean of the smallest ``tail_count(len, share)`` of ``values`` (one
+    axis): CVaR_share of the lower tail. ``share`` is static."""
+    return -upper_tail_mean(-values, share)
 
 
 def slack_loss(env, actor, shield_params, omega, xs, obs, share: float = 1.0):
@@ -141,27 +147,34 @@ def critic_loss(env, actor, q_value, shield_params, omega, xs, obs):
 
 
 def shifted_margin(env, actor, shield_params, omega, x0s, omega0s, shifts,
-                   temperature: float = MARGIN_TEMPERATURE):
-    """The shielded plant's safety margin under shifted plants: a soft-min over
-    rollouts i of the soft-min over steps of the barriers, where rollout i's
-    plant is ``omega0s[i] + shifts[i]`` and the shield's rows assume ``omega``.
+                   share: float = 0.0, temperature: float = MARGIN_TEMPERATURE):
+    """The shielded plant's safety margin under shifted plants: over rollouts i
+    of the soft-min over steps of the barriers, where rollout i's plant is
+    ``omega0s[i] + shifts[i]`` and the shield's rows assume ``omega``, the
+    mean of the lowest ``share`` of them (CVaR_share, ``lower_tail_mean``), or
+    with ``share = 0`` their soft-min.
 
     Maximised over omega in the ball with shifts of size rho in many
     directions, it picks the one belief whose shield keeps the most threatened
     of those plants furthest from the barrier: the ball's worst case for
     safety enters as the plants' shifts (the inner infimum, sampled), and
     omega is the single-level answer to it. ``temperature`` (units of h)
-    smooths both minima so every rollout and step near the minimum gets
+    smooths the minima so every rollout and step near the minimum gets
     gradient; the soft-min is below the minimum by at most
-    ``temperature * log(count)``. Differentiable in omega through the rollout
-    scan and the QP's implicit gradient.
+    ``temperature * log(count)``. A share > 0 averages over the most
+    threatened plants instead of following the single worst one of the
+    sample. Differentiable in omega through the rollout scan and the QP's
+    implicit gradient.
     """
 
     def one(x0, w0, shift):
         traj = rollout.rollout(env, actor, x0, w0 + shift, omega, shield_params)
         return rollout.soft_min(traj.barriers, temperature)
 
-    return rollout.soft_min(jax.vmap(one)(x0s, omega0s, shifts), temperature)
+    margins = jax.vmap(one)(x0s, omega0s, shifts)
+    if share > 0:
+        return lower_tail_mean(margins, share)
+    return rollout.soft_min(margins, temperature)
 
 
 class Context(NamedTuple):
@@ -210,7 +223,8 @@ def _margin_objective(omega, ctx: Context):
     shifts = ctx.rho * ball.rotated_directions(k_d, env.state_size, env.config.shift_dims,
                                                count).astype(omega0s.dtype)
     actor = make_actor(cfg, ctx.learner.actor_params)
-    return shifted_margin(env, actor, ctx.shield_params, omega, x0s, omega0s, shifts)
+    return shifted_margin(env, actor, ctx.shield_params, omega, x0s, omega0s, shifts,
+                          cfg.omega_shift_share)
 
 
 def _critic_objective(omega, ctx: Context):

@@ -22,6 +22,7 @@ import sys
 
 from dsrl_jax import configs
 from dsrl_jax.experiment import compare
+from dsrl_jax.experiment.runner import RunError
 from experiments.common import COMMITTED, ENVS, JOBS, RESULTS, SEEDS, write_json
 
 
@@ -54,7 +55,7 @@ def main(argv=None) -> int:
         return 2
     try:
         merged = add_modes(args.env, modes)
-    except ValueError as exc:
+    except (ValueError, RunError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(f"{COMMITTED / (args.env + '.json')}: modes {', '.join(merged['modes'])}")

@@ -13,7 +13,10 @@ shifts. For the learned and the best belief it also gives the margin
 objective's value (``dro.shifted_margin``) on one fixed sample, 8 of the
 evaluation's episodes under each of 32 shifts of size rho: whether the
 objective ranks the safe belief above the learned one (the ascent stopped
-short) or not (the objective itself misleads).
+short) or not (the objective itself misleads); and, for 16 draws of the
+objective's random sample at the learned omega, the cosine between its gradient
+and omega - c, with the soft-min over rollouts and with the default CVaR share
+(negative: one ascent step would move omega into the ball).
 
 If a safe belief that also reaches the goal exists, an objective that finds it
 could make one omega distributionally safe for that policy; if none exists, no
@@ -21,24 +24,29 @@ constant omega can, and the policy's share of the safety (or a state-dependent
 belief, ``robust``) is what remains.
 
 Run: .venv/bin/python -m experiments.diagnose_belief --run results/quad-added/dsrl-margin
-Writes <run>/diagnose_belief.json, and a copy to ``--out`` when given.
+Writes ``--out`` (default ``results/diagnose_belief_<run folder's name>.json``;
+not inside the run folder, which a retraining refuses to replace with files
+that are not its own).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dsrl_jax import dro, load_policy, rollout
+from dsrl_jax import ball, dro, load_policy, rollout
 from dsrl_jax import evaluate as ev
+from experiments.common import RESULTS, write_json
 
 EPISODES = 32
 BELIEF_DIRECTIONS = 48  # per sphere: ~30 degrees apart on a 3-sphere's surface
+# The margin objective's aggregations whose gradient directions are compared:
+# the soft-min over rollouts (0) and the default CVaR share.
+GRADIENT_SHARES = (0.0, 0.25)
 
 
 def beliefs(env) -> np.ndarray:
@@ -93,11 +101,39 @@ def margin_value(policy, seed: int, omega, episodes: int = 8, directions: int = 
     return float(rollout.soft_min(m["soft_min"], dro.MARGIN_TEMPERATURE))
 
 
-def diagnose(run_dir: Path, copy_to: Path | None = None) -> dict:
+def gradient_cosines(policy, seed: int, omega, share: float, samples: int = 16,
+                     count: int = 32) -> list[float]:
+    """cos(grad M, omega - c) of the margin objective at ``omega`` for ``samples``
+    draws of its random sample (starts, prior draws, turned directions) as the
+    ascent makes them: negative where one ascent step would move omega into
+    the ball. ``share`` as ``omega_shift_share``."""
+    env = policy.env
+    actor, params = policy.actor(seed), policy.shield_params
+    center = jnp.asarray(env.disturbance_mean)
+    rho = env.config.shift_size
+
+    @jax.jit
+    def cosine(k):
+        k_x, k_d = jax.random.split(k)
+        s0 = jax.vmap(env.reset)(jax.random.split(k_x, count))
+        shifts = rho * ball.rotated_directions(k_d, env.state_size, env.config.shift_dims,
+                                               count)
+        grad = jax.grad(lambda w: dro.shifted_margin(
+            env, actor, params, w, s0.pipeline_state, s0.info["disturbance"], shifts,
+            share))(jnp.asarray(omega))
+        grad = jnp.where(env.ambiguity_mask, grad, 0.0)
+        d = jnp.asarray(omega) - center
+        return grad @ d / (jnp.linalg.norm(grad) * jnp.linalg.norm(d))
+
+    keys = jax.random.split(jax.random.PRNGKey(0), samples)
+    return [float(cosine(k)) for k in keys]
+
+
+def diagnose(run_dir: Path, out: Path | None = None) -> dict:
     loaded = load_policy(run_dir)
     policy = loaded.with_shield("nominal")  # the plain rows, omega passed per call
     grid = beliefs(policy.env)
-    out = []
+    seeds = []
     for seed in range(policy.num_seeds):
         learned = np.asarray(loaded.omega[seed], np.float32)
         rows = scan_seed(policy, seed, np.concatenate([learned[None], grid]))
@@ -108,9 +144,11 @@ def diagnose(run_dir: Path, copy_to: Path | None = None) -> dict:
                                                 r["worst_min_h"]))
         margins = {"learned": margin_value(policy, seed, learned),
                    "best": margin_value(policy, seed, np.asarray(best["omega"], np.float32))}
-        out.append({"seed": seed, "learned": own, "safe_beliefs": len(safe),
+        cosines = {str(share): gradient_cosines(policy, seed, learned, share)
+                   for share in GRADIENT_SHARES}
+        seeds.append({"seed": seed, "learned": own, "safe_beliefs": len(safe),
                     "beliefs": len(scan), "best": best, "margin_objective": margins,
-                    "scan": scan})
+                    "gradient_cosines": cosines, "scan": scan})
         print(f"seed {seed}: learned omega {np.round(learned, 3).tolist()} worst-of-16 "
               f"violations {own['worst_violation_rate']:.0%}, "
               f"success {own['success_unshifted']:.0%}"
@@ -118,11 +156,14 @@ def diagnose(run_dir: Path, copy_to: Path | None = None) -> dict:
               f"best {np.round(best['omega'], 3).tolist()}: {best['worst_violation_rate']:.0%}, "
               f"success {best['success_unshifted']:.0%} / {best['success_min_over_shifts']:.0%} "
               f"(no shift / worst over shifts); margin objective {margins['learned']:.3f} "
-              f"at the learned omega, {margins['best']:.3f} at the best", flush=True)
+              f"at the learned omega, {margins['best']:.3f} at the best; samples whose "
+              f"gradient points into the ball: " + ", ".join(
+                  f"{sum(c < 0 for c in v)} of {len(v)} (share {k})" for k, v in cosines.items()),
+              flush=True)
     result = {"run": str(run_dir), "env": policy.config.env, "episodes": EPISODES,
-              "rho": policy.env.config.shift_size, "seeds": out}
-    for path in [Path(run_dir) / "diagnose_belief.json"] + ([copy_to] if copy_to else []):
-        path.write_text(json.dumps(result, indent=2))
+              "rho": policy.env.config.shift_size, "seeds": seeds}
+    out_path = out or RESULTS / f"diagnose_belief_{Path(run_dir).name}.json"
+    write_json(Path(out_path), result)
     return result
 
 

@@ -169,11 +169,16 @@ def test_older_schemas_migrate_to_what_their_fields_meant():
     """A schema-2 config (before cone_nappes, the omega objectives and CVaR)
     reads as the double cone, the return objective and the plain mean; a
     schema-3 one as the plain mean; a schema-4 one trained on the prior alone;
-    a schema-5 one (before the margin objective) with the default shift count."""
+    a schema-5 one (before the margin objective) with the default shift count;
+    a schema-6 one with the margin's soft-min over every rollout (share 0)."""
     from dsrl_jax.experiment import compare
 
     now = compare.same_form(configs.get("quad").override(**{"env.cone_nappes": 2}))
-    v5 = {k: v for k, v in now.items() if k != "omega_shifts"} | {"schema": 5}
+    v6 = {k: v for k, v in now.items() if k != "omega_shift_share"} | {"schema": 6}
+    assert compare.saved_form(v6) == now  # the return objective: the field's default
+    margin = {**v6, "omega_objective": "margin"}
+    assert configs.Config.from_dict(margin).omega_shift_share == 0.0
+    v5 = {k: v for k, v in v6.items() if k != "omega_shifts"} | {"schema": 5}
     assert compare.saved_form(v5) == now
     v4 = {k: v for k, v in v5.items() if k != "train_shift"} | {"schema": 4}
     assert compare.saved_form(v4) == now  # trained on the prior alone

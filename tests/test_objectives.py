@@ -189,7 +189,7 @@ def test_omega_cvar_is_a_share_of_the_slack_objective_only():
         base.override(omega_objective="critic", omega_cvar=0.5)
 
 
-def _probe_margin_closed_form(cfg, x0s, w0s, shifts, w_hat, t):
+def _probe_margin_closed_form(cfg, x0s, w0s, shifts, w_hat, t, share=0.0):
     """The probe's shielded rollouts written out in float64: the row is
     u <= kappa h - w_hat, so a full push becomes u = max(-1, min(1, kappa h -
     w_hat)) (the least violation at -1 when the row and the box miss each
@@ -209,6 +209,8 @@ def _probe_margin_closed_form(cfg, x0s, w0s, shifts, w_hat, t):
             h = h - env.dt * (u + w)
             hs.append(h)
         inner.append(soft_min(hs))
+    if share > 0:  # the mean of the lowest ceil(share * count)
+        return float(np.mean(np.sort(inner)[:int(np.ceil(share * len(inner)))]))
     return soft_min(inner)
 
 
@@ -241,6 +243,17 @@ def test_margin_on_the_probe_is_its_closed_form_and_peaks_at_c_plus_rho():
     # soft-min is below it by at most t log(4 * 41)).
     t, count = dro.MARGIN_TEMPERATURE, 4 * (env.horizon + 1)
     assert values[-1] + t * np.log(count) >= 0 > values[0]
+    # The CVaR over rollouts (share 1/2: the two plants pushed by +rho): the
+    # same closed form, averaged instead of soft-minimised, the same maximiser.
+    cvar = jax.jit(jax.vmap(lambda om: dro.shifted_margin(
+        env, push, cfg.shield_params, om, jnp.asarray(x0s)[:, None], jnp.asarray(w0s)[:, None],
+        jnp.asarray(shifts)[:, None], share=0.5)))
+    values = np.asarray(cvar(jnp.asarray(omegas, jnp.float32)[:, None]))
+    want = [_probe_margin_closed_form(cfg, x0s, w0s, shifts, w, dro.MARGIN_TEMPERATURE, 0.5)
+            for w in omegas]
+    np.testing.assert_allclose(values, want, rtol=0,
+                               atol=4 * env.horizon * np.finfo(np.float32).eps)
+    assert np.all(np.diff(values) >= 0) and np.argmax(values) == len(omegas) - 1
 
 
 def test_margin_gradient_matches_finite_differences_float64():
@@ -268,3 +281,13 @@ def test_margin_gradient_matches_finite_differences_float64():
             # O(eps |f| / step) ~ 1e-10 here; the soft-min's curvature is 1 / t.
             assert abs(grad - fd) <= 1e-6 * max(1.0, abs(fd)), (w, grad, fd)
             assert grad > 0
+
+
+def test_omega_shift_share_is_a_share_of_the_margin_objective_only():
+    """Out of [0, 1], or set for another objective: one error naming the field."""
+    cfg = configs.get("probe")
+    with pytest.raises(ValueError, match="omega_shift_share must be in"):
+        cfg.override(omega_objective="margin", omega_shift_share=1.5)
+    with pytest.raises(ValueError, match="applies to the margin objective only"):
+        cfg.override(omega_objective="slack", omega_shift_share=0.5)
+    assert cfg.override(omega_objective="margin", omega_shift_share=0.0).omega_shift_share == 0
