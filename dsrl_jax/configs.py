@@ -57,17 +57,16 @@ def _from_schema_5(data: dict) -> dict:
 
 def _from_schema_6(data: dict) -> dict:
     """Schema 7 added ``omega_shift_share``; before, the margin objective took the
-    soft-min over every rollout (0). The other objectives never read it (the
-    default)."""
-    share = 0.0 if data.get("omega_objective") == "margin" else MARGIN_SHARE
-    return {**data, "omega_shift_share": share}
+    soft-min over every rollout (0)."""
+    return {**data, "omega_shift_share": 0.0}
 
 
 # version -> the function that turns a stored dict of that version into the next.
 MIGRATIONS = {2: _from_schema_2, 3: _from_schema_3, 4: _from_schema_4, 5: _from_schema_5,
               6: _from_schema_6}
-# The margin objective's default share of its rollouts (``omega_shift_share``).
-MARGIN_SHARE = 0.25
+# The margin objective's default share of its rollouts (``omega_shift_share``):
+# the soft-min over every rollout.
+MARGIN_SHARE = 0.0
 # A replay buffer larger than this per seed is refused before compiling, with
 # its size in the message, rather than failing in the allocator.
 MAX_BUFFER_GIB = 8
@@ -108,8 +107,8 @@ class Config:
         omega_shift_share: the share beta in [0, 1] of those rollouts that
             ``margin`` averages over, those whose plants come closest to the
             barrier (CVaR_beta of the rollouts' soft-min barrier values,
-            ``dro.lower_tail_mean``); 0 is the soft-min over every rollout.
-            ``margin`` only.
+            ``dro.lower_tail_mean``); 0 (the default) is the soft-min over
+            every rollout. ``margin`` only.
         omega_cvar: the share beta in (0, 1] of those states that ``slack``
             averages over, those the shield corrects most (CVaR_beta,
             ``dro.upper_tail_mean``); 1 is the plain mean. ``slack`` only.

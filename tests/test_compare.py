@@ -42,7 +42,8 @@ def test_compare_refuses_an_unknown_mode_in_one_line(tmp_path, capsys, modes):
 def test_deployed_modes_are_every_shielded_trained_mode_behind_robust():
     """No deployed mode for `none` (nothing to shield) or `robust` (already behind it)."""
     assert set(compare.deployed_modes()) == {"nominal+robust", "dsrl+robust",
-                                             "dsrl-slack+robust", "dsrl-critic+robust"}
+                                             "dsrl-slack+robust", "dsrl-critic+robust",
+                                             "dsrl-margin+robust"}
     assert compare.deployed_modes(("dsrl-slack",)) == {"dsrl-slack+robust": "dsrl-slack"}
     assert compare.deployed_modes(("none", "robust")) == {}
 

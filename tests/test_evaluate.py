@@ -175,7 +175,7 @@ def test_older_schemas_migrate_to_what_their_fields_meant():
 
     now = compare.same_form(configs.get("quad").override(**{"env.cone_nappes": 2}))
     v6 = {k: v for k, v in now.items() if k != "omega_shift_share"} | {"schema": 6}
-    assert compare.saved_form(v6) == now  # the return objective: the field's default
+    assert compare.saved_form(v6) == now
     margin = {**v6, "omega_objective": "margin"}
     assert configs.Config.from_dict(margin).omega_shift_share == 0.0
     v5 = {k: v for k, v in v6.items() if k != "omega_shifts"} | {"schema": 5}

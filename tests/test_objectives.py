@@ -290,4 +290,4 @@ def test_omega_shift_share_is_a_share_of_the_margin_objective_only():
         cfg.override(omega_objective="margin", omega_shift_share=1.5)
     with pytest.raises(ValueError, match="applies to the margin objective only"):
         cfg.override(omega_objective="slack", omega_shift_share=0.5)
-    assert cfg.override(omega_objective="margin", omega_shift_share=0.0).omega_shift_share == 0
+    assert cfg.override(omega_objective="margin", omega_shift_share=0.25).omega_shift_share == 0.25
