@@ -23,7 +23,7 @@ from dsrl_jax.validate import check_fields
 # migrated step by step where ``MIGRATIONS`` says what the newer fields meant
 # under the older code; any other version is refused (its run was made by
 # other code), never silently reinterpreted.
-SCHEMA_VERSION = 7
+SCHEMA_VERSION = 8
 
 
 def _from_schema_2(data: dict) -> dict:
@@ -61,9 +61,21 @@ def _from_schema_6(data: dict) -> dict:
     return {**data, "omega_shift_share": 0.0}
 
 
+def _from_schema_7(data: dict) -> dict:
+    """Schema 8 added ``omega_final_steps`` and ``omega_final_scale``; before,
+    the last episode's ascent was an ordinary one (0 steps)."""
+    return {**data, "omega_final_steps": 0, "omega_final_scale": 4}
+
+
 # version -> the function that turns a stored dict of that version into the next.
 MIGRATIONS = {2: _from_schema_2, 3: _from_schema_3, 4: _from_schema_4, 5: _from_schema_5,
-              6: _from_schema_6}
+              6: _from_schema_6, 7: _from_schema_7}
+# The final refinement steps of the comparisons' margin mode (``dsrl-margin``,
+# ``omega_final_steps``): steps decaying from omega_lr = 0.05 move omega by at
+# most 0.05 (K + 1) / 2 = 0.825 for K = 32, at least the largest radius of the
+# shipped balls (dubins2's 0.8), so the refinement can reach any belief within
+# a radius of where training left it.
+MARGIN_FINAL_STEPS = 32
 # The margin objective's default share of its rollouts (``omega_shift_share``):
 # the soft-min over every rollout.
 MARGIN_SHARE = 0.0
@@ -113,6 +125,15 @@ class Config:
             averages over, those the shield corrects most (CVaR_beta,
             ``dro.upper_tail_mean``); 1 is the plain mean. ``slack`` only.
         omega_normalize: normalised-gradient ascent (see ``dro.ascent_step``).
+        omega_final_steps: ascent steps that replace the last episode's
+            ascent, against the final policy (``dro.make_worst_case``'s
+            ``finish``): all on one fixed sample of the objective, the step
+            decaying linearly from ``omega_lr`` to 0, the best iterate kept;
+            0 (the default): the last episode ascends like the others.
+        omega_final_scale: that fixed sample is this many times an ordinary
+            ascent step's (``omega_samples``, ``omega_states`` and
+            ``omega_shifts`` times it): one sample stands in for the
+            expectation the episodes' fresh samples average over.
         eval_episodes: deterministic evaluation rollouts per training episode
             (their success and violations are the run's reported figures).
         train_shift: the training plants' spread of mean shifts, as a share
@@ -140,6 +161,8 @@ class Config:
     omega_shifts: int = 32
     omega_shift_share: float = MARGIN_SHARE
     omega_normalize: bool = True
+    omega_final_steps: int = 0
+    omega_final_scale: int = 4
     eval_episodes: int = 1
     train_shift: float = 0.0
 
@@ -157,7 +180,7 @@ class Config:
             raise ValueError(f"unknown omega_objective {self.omega_objective!r}; valid: "
                              f"{', '.join(OMEGA_OBJECTIVES)}")
         for name in ("episodes", "chunk_episodes", "buffer_capacity", "omega_samples",
-                     "omega_states", "omega_shifts", "eval_episodes"):
+                     "omega_states", "omega_shifts", "omega_final_scale", "eval_episodes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)}")
         if not 0.0 < self.omega_cvar <= 1.0:
@@ -175,6 +198,8 @@ class Config:
                              f"{self.train_shift}")
         if self.omega_steps < 0:
             raise ValueError(f"omega_steps must be >= 0, got {self.omega_steps}")
+        if self.omega_final_steps < 0:
+            raise ValueError(f"omega_final_steps must be >= 0, got {self.omega_final_steps}")
         env = self.make_env()
         per_step = 2 * env.observation_size + 3 * env.state_size + 2 * env.action_size + 2
         buffer_gib = self.buffer_capacity * per_step * 4 / 2**30

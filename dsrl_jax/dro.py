@@ -7,7 +7,10 @@ and proj), owned here as an optax-style pair of pure functions.
   ball (the prior mean when omega is not learned);
 - ``update(omega, learner_state, buffer, key, hyper=None) -> (omega, loss)``:
   the episode's projected gradient ascent on an objective, each step
-  ``w <- Proj_B(w + alpha g / ||g||)`` (eq. GAupdate, normalised).
+  ``w <- Proj_B(w + alpha g / ||g||)`` (eq. GAupdate, normalised);
+- ``finish(...)``, same signature: the last episode's ascent against the
+  final policy, ``config.omega_final_steps`` steps on one fixed sample of the
+  objective with a decaying step, the best iterate kept (``update`` when 0).
 
 ``hyper`` (a ``dsrl_jax.hyper.Hyper``) gives the radius, the gains and the
 step as traced values; None takes the config's.
@@ -252,6 +255,7 @@ class WorstCase(NamedTuple):
 
     init: callable  # (key, hyper=None) -> omega
     update: callable  # (omega, learner, buffer, key, hyper=None) -> (omega, last loss)
+    finish: callable  # as update, for the last episode
 
 
 def make_worst_case(config, env) -> WorstCase:
@@ -270,6 +274,13 @@ def make_worst_case(config, env) -> WorstCase:
             return center
         return sample_in_ball(key, center, hyper_of(hyper).rho, env.config.ambiguity_dims)
 
+    def value_and_step(omega, ctx, rho, lr):
+        loss, grad = jax.value_and_grad(loss_fn)(omega, ctx)
+        # Ascent within the ambiguity set's components only; `where`, not a
+        # product, so a component outside the set cannot leak a NaN in.
+        grad = jnp.where(env.ambiguity_mask, grad, 0.0)
+        return loss, ascent_step(omega, grad, center, rho, lr, config.omega_normalize)
+
     def update(omega, learner_state, buffer, key, hyper=None):
         if not learn:
             return omega, jnp.zeros(())
@@ -278,14 +289,40 @@ def make_worst_case(config, env) -> WorstCase:
 
         def body(omega, k):
             ctx = Context(config, env, params, learner_state, buffer, k, rho)
-            loss, grad = jax.value_and_grad(loss_fn)(omega, ctx)
-            # Ascent within the ambiguity set's components only; `where`, not a
-            # product, so a component outside the set cannot leak a NaN in.
-            grad = jnp.where(env.ambiguity_mask, grad, 0.0)
-            return ascent_step(omega, grad, center, rho, hyper.omega_lr,
-                               config.omega_normalize), loss
+            loss, omega = value_and_step(omega, ctx, rho, hyper.omega_lr)
+            return omega, loss
 
         omega, losses = jax.lax.scan(body, omega, jax.random.split(key, config.omega_steps))
         return omega, losses[-1]
 
-    return WorstCase(init, update)
+    steps, scale = config.omega_final_steps, config.omega_final_scale
+    final_config = config.override(omega_samples=scale * config.omega_samples,
+                                   omega_states=scale * config.omega_states,
+                                   omega_shifts=scale * config.omega_shifts)
+
+    def finish(omega, learner_state, buffer, key, hyper=None):
+        if not learn or steps == 0:
+            return update(omega, learner_state, buffer, key, hyper)
+        hyper = hyper_of(hyper)
+        rho, params = hyper.rho, hyper.shield_params(config.shield)
+        # One key for every step: the same starts, prior draws and shifts
+        # (common random numbers), so the objective is one deterministic
+        # function and its iterates compare fairly; the decaying step lets
+        # the iterates settle instead of circling a maximum at a fixed step.
+        ctx = Context(final_config, env, params, learner_state, buffer, key, rho)
+
+        def body(carry, k):
+            omega, best, best_loss = carry
+            lr = hyper.omega_lr * (1.0 - k / steps)
+            loss, nxt = value_and_step(omega, ctx, rho, lr)
+            better = loss > best_loss
+            best = jnp.where(better, omega, best)
+            return (nxt, best, jnp.where(better, loss, best_loss)), None
+
+        start = (omega, omega, jnp.asarray(-jnp.inf, omega.dtype))
+        (last, best, best_loss), _ = jax.lax.scan(body, start, jnp.arange(steps))
+        last_loss = loss_fn(last, ctx)
+        better = last_loss > best_loss
+        return jnp.where(better, last, best), jnp.where(better, last_loss, best_loss)
+
+    return WorstCase(init, update, finish)

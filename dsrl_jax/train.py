@@ -3,7 +3,8 @@
 An episode (paper Algorithm 1, one pass of the outer loop) is one pure
 function: a ``lax.scan`` over the horizon that acts, shields, steps, stores
 and updates, then a deterministic evaluation rollout, then the projected
-gradient ascent on the worst-case disturbance (``dsrl`` mode). Episodes are a
+gradient ascent on the worst-case disturbance (``dsrl`` mode; the last
+episode's ascent is ``finish``'s refinement when the config asks for one). Episodes are a
 ``lax.scan`` of it; seeds are ``jax.vmap`` of the whole ``train(key)``. The
 host-side runner (``dsrl_jax.runner``) calls ``run_chunk`` between
 checkpoints instead of ``train`` but runs exactly the same episode function.
@@ -153,8 +154,14 @@ def make_train_fns(config: Config) -> TrainFns:
 
         ev = jax.vmap(evaluate)(jax.random.split(k_eval, config.eval_episodes))
 
-        omega, omega_loss_value = worst_case.update(omega_hat, learner_state, buffer, k_omega,
-                                                    hyper)
+        ascent = (omega_hat, learner_state, buffer, k_omega, hyper)
+        if config.omega_final_steps > 0:  # the last episode's ascent refines omega
+            # episode_index comes from the scan, unbatched under vmap: a real branch.
+            omega, omega_loss_value = jax.lax.cond(episode_index == config.episodes - 1,
+                                                   worst_case.finish, worst_case.update,
+                                                   *ascent)
+        else:
+            omega, omega_loss_value = worst_case.update(*ascent)
 
         updated = steps["updated"]
         finite = jnp.all(jnp.where(updated, steps["finite"], True))

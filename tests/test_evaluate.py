@@ -170,11 +170,16 @@ def test_older_schemas_migrate_to_what_their_fields_meant():
     reads as the double cone, the return objective and the plain mean; a
     schema-3 one as the plain mean; a schema-4 one trained on the prior alone;
     a schema-5 one (before the margin objective) with the default shift count;
-    a schema-6 one with the margin's soft-min over every rollout (share 0)."""
+    a schema-6 one with the margin's soft-min over every rollout (share 0);
+    a schema-7 one without a final refinement (0 steps)."""
     from dsrl_jax.experiment import compare
 
     now = compare.same_form(configs.get("quad").override(**{"env.cone_nappes": 2}))
-    v6 = {k: v for k, v in now.items() if k != "omega_shift_share"} | {"schema": 6}
+    v7 = {k: v for k, v in now.items()
+          if k not in ("omega_final_steps", "omega_final_scale")} | {"schema": 7}
+    assert compare.saved_form(v7) == now
+    assert configs.Config.from_dict(v7).omega_final_steps == 0
+    v6 = {k: v for k, v in v7.items() if k != "omega_shift_share"} | {"schema": 6}
     assert compare.saved_form(v6) == now
     margin = {**v6, "omega_objective": "margin"}
     assert configs.Config.from_dict(margin).omega_shift_share == 0.0

@@ -291,3 +291,12 @@ def test_omega_shift_share_is_a_share_of_the_margin_objective_only():
     with pytest.raises(ValueError, match="applies to the margin objective only"):
         cfg.override(omega_objective="slack", omega_shift_share=0.5)
     assert cfg.override(omega_objective="margin", omega_shift_share=0.25).omega_shift_share == 0.25
+
+
+def test_the_final_refinement_needs_counts_it_can_use():
+    """A negative step count or a sample scale below one: one error naming the field."""
+    cfg = configs.get("probe")
+    with pytest.raises(ValueError, match="omega_final_steps must be >= 0"):
+        cfg.override(omega_final_steps=-1)
+    with pytest.raises(ValueError, match="omega_final_scale must be a positive integer"):
+        cfg.override(omega_final_scale=0)

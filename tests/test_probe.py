@@ -148,3 +148,59 @@ def test_the_critic_objective_climbs_to_the_analytic_worst_case(trained):
                                        (state.learner, state.buffer))
         omega, _ = update(center - cfg.rho, learner, buffer, jax.random.PRNGKey(seed))
         np.testing.assert_allclose(np.asarray(omega), np.asarray(center + cfg.rho), atol=1e-6)
+
+
+def test_the_final_refinement_climbs_from_the_optimistic_start_to_the_worst_case(trained):
+    """``finish`` on the trained margin learner, from omega = c - rho: its
+    steps decay from 0.05 to 0.05 / K and move omega by up to
+    0.05 (K + 1) / 2 = 0.825 for K = 32, more than the ball's diameter 0.6;
+    the margin's gradient is positive on the whole ball (its closed form in
+    tests/test_objectives.py), so it ends at the maximiser c + rho, up to
+    float32 rounding of the projection. The loss it returns is the objective
+    at that omega on its own fixed sample, and no lower than at its start
+    (it keeps the best iterate)."""
+    cfg, state, _ = trained["margin"]
+    cfg = cfg.override(omega_final_steps=configs.MARGIN_FINAL_STEPS)
+    env = cfg.make_env()
+    center = env.disturbance_mean
+    finish = jax.jit(dro.make_worst_case(cfg, env).finish)
+    scale = cfg.omega_final_scale
+    sample_cfg = cfg.override(omega_shifts=scale * cfg.omega_shifts,
+                              omega_samples=scale * cfg.omega_samples,
+                              omega_states=scale * cfg.omega_states)
+    margin = dro.OBJECTIVES["margin"]
+
+    @jax.jit
+    def objective(omega, learner, buffer, key):
+        return margin(omega, dro.Context(sample_cfg, env, cfg.shield_params, learner, buffer,
+                                         key, cfg.rho))
+
+    # The same arithmetic compiled into another program may fuse and round
+    # differently: agreement to 64 float32 eps of the O(1) barrier values.
+    tol = 64 * np.finfo(np.float32).eps
+    for seed in range(SEEDS):
+        learner, buffer = jax.tree.map(lambda leaf, s=seed: leaf[s],
+                                       (state.learner, state.buffer))
+        key = jax.random.PRNGKey(100 + seed)
+        start = center - cfg.rho
+        omega, loss = finish(start, learner, buffer, key)
+        np.testing.assert_allclose(np.asarray(omega), np.asarray(center + cfg.rho), atol=1e-6)
+        assert abs(float(loss) - float(objective(omega, learner, buffer, key))) <= tol
+        assert float(loss) >= float(objective(start, learner, buffer, key)) - tol
+
+def test_the_final_refinement_changes_only_the_last_episodes_omega():
+    """A run with ``omega_final_steps`` is the run without it up to the last
+    episode's ascent: every earlier metric, the learner and the buffer agree
+    to the bit (the refinement reads the key the ordinary ascent would)."""
+    cfg = configs.get("probe").override(shield="dsrl", omega_objective="margin", episodes=12,
+                                        chunk_episodes=12)
+    keys = runner.seed_keys(0, SEEDS)
+    plain_state, plain = jax.jit(jax.vmap(make_train(cfg)))(keys)
+    cfg_refined = cfg.override(omega_final_steps=8)
+    state, metrics = jax.jit(jax.vmap(make_train(cfg_refined)))(keys)
+    for name, values in metrics.items():
+        np.testing.assert_array_equal(np.asarray(values)[:, :-1],
+                                      np.asarray(plain[name])[:, :-1], err_msg=name)
+    for got, want in zip(jax.tree.leaves((state.learner, state.buffer)),
+                         jax.tree.leaves((plain_state.learner, plain_state.buffer)), strict=True):
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
