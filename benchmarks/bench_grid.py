@@ -19,7 +19,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from benchmarks.report import write_section
+from benchmarks.report import table, write_section
 from dsrl_jax.experiment.machine import describe
 
 START, END = "<!-- bench-grid:start -->", "<!-- bench-grid:end -->"
@@ -79,12 +79,13 @@ def main(argv=None):
         "(its wall time less its evaluation) against the 12 `train` runs one after another "
         "(the sum of their wall times, each a fresh process).",
         "",
-        "| | wall time (s) | compile (s) | env steps/s |",
-        "|---|---|---|---|",
-        f"| one `sweep --grid`, {r['points'] * args.seeds} runs | {r['grid_wall_s']:.0f} | "
-        f"{r['grid_compile_s']:.1f} | {r['grid_steps_per_s']:.0f} |",
-        f"| {r['points']} `train` runs of {args.seeds} seeds | {r['sequential_wall_s']:.0f} | "
-        f"{r['single_compile_mean_s']:.1f} each | {r['single_steps_per_s']:.0f} |",
+        *table(["", "wall time (s)", "compile (s)", "env steps/s"],
+               [[f"one `sweep --grid`, {r['points'] * args.seeds} runs",
+                 f"{r['grid_wall_s']:.0f}", f"{r['grid_compile_s']:.1f}",
+                 f"{r['grid_steps_per_s']:.0f}"],
+                [f"{r['points']} `train` runs of {args.seeds} seeds",
+                 f"{r['sequential_wall_s']:.0f}", f"{r['single_compile_mean_s']:.1f} each",
+                 f"{r['single_steps_per_s']:.0f}"]], numeric_from=4),
         "",
         f"The grid takes {r['sequential_wall_s'] / r['grid_wall_s']:.1f}x less wall time; its "
         f"compile is {r['grid_compile_s'] / r['single_compile_s']:.2f}x one run's. Per env "

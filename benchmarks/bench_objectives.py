@@ -20,7 +20,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from benchmarks.report import write_section
+from benchmarks.report import table, write_section
 from dsrl_jax.configs import OMEGA_OBJECTIVES
 from dsrl_jax.experiment.machine import describe
 
@@ -64,12 +64,10 @@ def main(argv=None):
         "chunk (env steps of all seeds, each with one DDPG update, plus the episode's ω "
         "ascent); compile: the run's chunk compile.",
         "",
-        "| env | ω objective | env steps/s (total) | compile (s) |",
-        "|---|---|---:|---:|",
+        *table(["env", "ω objective", "env steps/s (total)", "compile (s)"],
+               [[r["env"], r["objective"], f"{r['steps_per_s']:.0f}", f"{r['compile_s']:.1f}"]
+                for r in rows], numeric_from=2),
     ]
-    for r in rows:
-        lines.append(f"| {r['env']} | {r['objective']} | {r['steps_per_s']:.0f} | "
-                     f"{r['compile_s']:.1f} |")
     write_section(Path(args.out), "\n".join(lines), START, END)
 
 

@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from benchmarks.report import write_section
+from benchmarks.report import table, write_section
 from dsrl_jax import qp
 from dsrl_jax.experiment.machine import describe
 
@@ -119,14 +119,13 @@ def _markdown(rows, command):
              "one alone in closed form, then the enumeration of multi-row active sets, "
              "then the infeasible ones, then another row alone, each tier only on the "
              "instances that need it.", "",
-             f"Command: `{command}`", "",
-             "| k | batch | op | infeasible | ours solves/s | ours, feasible | "
-             "BoxOSQP solves/s | speedup | ours compile s | BoxOSQP compile s |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
-    for k, n, op, inf, a, af, b, sp, ca, cb in rows:
-        lines.append(f"| {k} | {n} | {op} | {inf:.0%} | {a:,.0f} | {af:,.0f} | {b:,.0f} | "
-                     f"{sp:,.0f}x | {ca:.2f} | {cb:.2f} |")
-    return "\n".join(lines)
+             f"Command: `{command}`", ""]
+    head = ["k", "batch", "op", "infeasible", "ours solves/s", "ours, feasible",
+            "BoxOSQP solves/s", "speedup", "ours compile s", "BoxOSQP compile s"]
+    cells = [[str(k), str(n), op, f"{inf:.0%}", f"{a:,.0f}", f"{af:,.0f}", f"{b:,.0f}",
+              f"{sp:,.0f}x", f"{ca:.2f}", f"{cb:.2f}"]
+             for k, n, op, inf, a, af, b, sp, ca, cb in rows]
+    return "\n".join(lines + table(head, cells, numeric_from=len(head)))
 
 
 def main():

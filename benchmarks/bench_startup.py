@@ -26,7 +26,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from benchmarks.report import write_section
+from benchmarks.report import table, write_section
 from dsrl_jax import configs
 from dsrl_jax.experiment.machine import describe
 
@@ -93,10 +93,10 @@ def main(argv=None):
         "(`experiment.chunk_store`, second run), from summary.json; wall: the whole "
         "process, imports, evaluation and records included.",
         "",
-        "| run | compile (s) | wall (s) |",
-        "|---|---:|---:|",
-        f"| first (empty cache) | {s['cold_compile_s']:.1f} | {s['cold_wall_s']:.1f} |",
-        f"| second (same config) | {s['warm_compile_s']:.1f} | {s['warm_wall_s']:.1f} |",
+        *table(["run", "compile (s)", "wall (s)"],
+               [["first (empty cache)", f"{s['cold_compile_s']:.1f}", f"{s['cold_wall_s']:.1f}"],
+                ["second (same config)", f"{s['warm_compile_s']:.1f}",
+                 f"{s['warm_wall_s']:.1f}"]]),
         "",
         f"`train --env {o['env']}` (dsrl) at {o['seeds']} seeds with the reference 2x64 "
         f"networks, {o['episodes']} episodes, cache off: the compiled chunks run at "

@@ -15,7 +15,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
-from benchmarks.report import write_section
+from benchmarks.report import table, write_section
 from dsrl_jax import configs, train
 from dsrl_jax.envs.dubins import THREE_DISCS  # the multi-row case: the dubins1_discs env
 from dsrl_jax.experiment.machine import describe
@@ -87,12 +87,12 @@ def main(argv=None):
         f"{THREE_DISCS} (`dsrl_jax.envs.dubins.THREE_DISCS`, the `dubins1_discs` env), "
         "a three-row QP.",
         "",
-        "| shield | rows | seeds | env steps/s (total) | steps/s per seed | compile (s) |",
-        "|---|---:|---:|---:|---:|---:|",
+        *table(["shield", "rows", "seeds", "env steps/s (total)", "steps/s per seed",
+                "compile (s)"],
+               [[r["shield"], str(r["rows"]), str(r["seeds"]), f"{r['steps_per_s']:.0f}",
+                 f"{r['steps_per_s'] / r['seeds']:.0f}", f"{r['compile_s']:.1f}"]
+                for r in rows]),
     ]
-    for r in rows:
-        lines.append(f"| {r['shield']} | {r['rows']} | {r['seeds']} | {r['steps_per_s']:.0f} | "
-                     f"{r['steps_per_s'] / r['seeds']:.0f} | {r['compile_s']:.1f} |")
     write_section(Path(args.out), "\n".join(lines), START, END)
 
 

@@ -16,3 +16,12 @@ def write_section(path, body: str, start: str, end: str) -> None:
     else:
         text = text.rstrip() + "\n\n" + section + "\n"
     path.write_text(text)
+
+
+def table(head: list[str], rows: list[list[str]], numeric_from: int = 1) -> list[str]:
+    """A Markdown table's lines: ``head``, the alignment row (columns from
+    ``numeric_from`` on right-aligned, as numbers read best) and ``rows``,
+    each a list of already formatted cells."""
+    align = ["---" if i < numeric_from else "---:" for i in range(len(head))]
+    return ["| " + " | ".join(head) + " |", "|" + "|".join(align) + "|",
+            *("| " + " | ".join(row) + " |" for row in rows)]

@@ -70,12 +70,6 @@ def _from_schema_7(data: dict) -> dict:
 # version -> the function that turns a stored dict of that version into the next.
 MIGRATIONS = {2: _from_schema_2, 3: _from_schema_3, 4: _from_schema_4, 5: _from_schema_5,
               6: _from_schema_6, 7: _from_schema_7}
-# The final refinement steps of the comparisons' margin mode (``dsrl-margin``,
-# ``omega_final_steps``): steps decaying from omega_lr = 0.05 move omega by at
-# most 0.05 (K + 1) / 2 = 0.825 for K = 32, at least the largest radius of the
-# shipped balls (dubins2's 0.8), so the refinement can reach any belief within
-# a radius of where training left it.
-MARGIN_FINAL_STEPS = 32
 # The margin objective's default share of its rollouts (``omega_shift_share``):
 # the soft-min over every rollout.
 MARGIN_SHARE = 0.0

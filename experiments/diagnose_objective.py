@@ -77,7 +77,7 @@ def diagnose(run_dir: Path, states: int) -> dict:
 
         def value(w, learner, buffer, key):
             return objective(w, dro.Context(config, env, config.shield_params, learner, buffer,
-                                            key))
+                                            key, config.rho))
 
         grad = np.asarray(jax.jit(jax.grad(value))(omega, learner, buffer, key))
         offset = np.asarray(omega) - center

@@ -152,15 +152,15 @@ def test_the_critic_objective_climbs_to_the_analytic_worst_case(trained):
 
 def test_the_final_refinement_climbs_from_the_optimistic_start_to_the_worst_case(trained):
     """``finish`` on the trained margin learner, from omega = c - rho: its
-    steps decay from 0.05 to 0.05 / K and move omega by up to
-    0.05 (K + 1) / 2 = 0.825 for K = 32, more than the ball's diameter 0.6;
+    K = 32 steps decay from 0.05 to 0.05 / K and move omega by up to
+    0.05 (K + 1) / 2 = 0.825, more than the ball's diameter 0.6;
     the margin's gradient is positive on the whole ball (its closed form in
     tests/test_objectives.py), so it ends at the maximiser c + rho, up to
     float32 rounding of the projection. The loss it returns is the objective
     at that omega on its own fixed sample, and no lower than at its start
     (it keeps the best iterate)."""
     cfg, state, _ = trained["margin"]
-    cfg = cfg.override(omega_final_steps=configs.MARGIN_FINAL_STEPS)
+    cfg = cfg.override(omega_final_steps=32)
     env = cfg.make_env()
     center = env.disturbance_mean
     finish = jax.jit(dro.make_worst_case(cfg, env).finish)

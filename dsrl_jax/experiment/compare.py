@@ -3,8 +3,7 @@
 A comparison's mode (``MODES``) is one run folder and one table row: a shield
 mode of ``shield.MODES``, with ``dsrl`` split by the omega objective it learns
 by (``dsrl`` is the paper's ``return``; ``dsrl-slack`` and ``dsrl-critic``
-the others of ``configs.OMEGA_OBJECTIVES``; ``dsrl-margin`` also refines its
-omega against the final policy, ``configs.MARGIN_FINAL_STEPS``).
+the others of ``configs.OMEGA_OBJECTIVES``).
 
 A deployed mode (``deployed_modes``, ``<mode>+robust``) is one more row without a
 run folder of its own: a trained mode's actors evaluated behind the robust
@@ -24,7 +23,7 @@ from pathlib import Path
 from typing import NamedTuple
 
 from dsrl_jax import evaluate, shield
-from dsrl_jax.configs import MARGIN_FINAL_STEPS, OMEGA_OBJECTIVES, Config
+from dsrl_jax.configs import OMEGA_OBJECTIVES, Config
 from dsrl_jax.experiment import chunk_store, interrupts, runner
 from dsrl_jax.experiment.machine import describe
 from dsrl_jax.policy import load_policy
@@ -41,9 +40,6 @@ def _modes() -> dict[str, dict]:
         for objective in OMEGA_OBJECTIVES:
             name = "dsrl" if objective == "return" else f"dsrl-{objective}"
             out[name] = {"shield": "dsrl", "omega_objective": objective}
-    # The margin's omega, ascended one noisy step per episode against a
-    # changing policy, is refined against the final one.
-    out["dsrl-margin"]["omega_final_steps"] = MARGIN_FINAL_STEPS
     return out
 
 
