@@ -50,8 +50,8 @@ from dsrl_jax.policy import make_actor
 MARGIN_TEMPERATURE = 0.01
 
 __all__ = ["OBJECTIVES", "WorstCase", "ascent_step", "critic_loss", "lower_tail_mean",
-           "make_worst_case", "project_ball", "return_loss", "sample_in_ball", "shifted_margin",
-           "slack_loss", "tail_count", "upper_tail_mean"]
+           "make_worst_case", "margin_shifts", "project_ball", "return_loss", "sample_in_ball",
+           "shifted_margin", "slack_loss", "tail_count", "upper_tail_mean"]
 
 
 def ascent_step(omega, grad, center, rho, lr, normalize: bool = True):
@@ -180,6 +180,13 @@ def shifted_margin(env, actor, shield_params, omega, x0s, omega0s, shifts,
     return rollout.soft_min(margins, temperature)
 
 
+def margin_shifts(env, key, rho, count: int) -> jax.Array:
+    """The margin objective's plant shifts: rho times ``count`` directions
+    spread over the sphere of the env's ``shift_dims``, turned by a random
+    rotation drawn from ``key`` (``ball.rotated_directions``)."""
+    return rho * ball.rotated_directions(key, env.state_size, env.config.shift_dims, count)
+
+
 class Context(NamedTuple):
     """What an objective may read: the run's config and env, the shield (with
     the run's traced gains and radius), the learner's state, the replay
@@ -191,7 +198,7 @@ class Context(NamedTuple):
     learner: object
     buffer: object
     key: jax.Array
-    rho: jax.Array | float = 0.0
+    rho: jax.Array | float
 
 
 def _return_objective(omega, ctx: Context):
@@ -223,8 +230,7 @@ def _margin_objective(omega, ctx: Context):
     k_x, k_w, k_d = jax.random.split(ctx.key, 3)
     x0s = jax.vmap(env.sample_initial_state)(jax.random.split(k_x, count))
     omega0s = buffer_sample(ctx.buffer, k_w, count).omega0
-    shifts = ctx.rho * ball.rotated_directions(k_d, env.state_size, env.config.shift_dims,
-                                               count).astype(omega0s.dtype)
+    shifts = margin_shifts(env, k_d, ctx.rho, count).astype(omega0s.dtype)
     actor = make_actor(cfg, ctx.learner.actor_params)
     return shifted_margin(env, actor, ctx.shield_params, omega, x0s, omega0s, shifts,
                           cfg.omega_shift_share)

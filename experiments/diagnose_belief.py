@@ -38,7 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dsrl_jax import ball, dro, load_policy, rollout
+from dsrl_jax import dro, load_policy, rollout
 from dsrl_jax import evaluate as ev
 from experiments.common import RESULTS, write_json
 
@@ -116,8 +116,7 @@ def gradient_cosines(policy, seed: int, omega, share: float, samples: int = 16,
     def cosine(k):
         k_x, k_d = jax.random.split(k)
         s0 = jax.vmap(env.reset)(jax.random.split(k_x, count))
-        shifts = rho * ball.rotated_directions(k_d, env.state_size, env.config.shift_dims,
-                                               count)
+        shifts = dro.margin_shifts(env, k_d, rho, count)
         grad = jax.grad(lambda w: dro.shifted_margin(
             env, actor, params, w, s0.pipeline_state, s0.info["disturbance"], shifts,
             share))(jnp.asarray(omega))
