@@ -85,7 +85,7 @@ def main(argv=None):
                  f"{r['grid_steps_per_s']:.0f}"],
                 [f"{r['points']} `train` runs of {args.seeds} seeds",
                  f"{r['sequential_wall_s']:.0f}", f"{r['single_compile_mean_s']:.1f} each",
-                 f"{r['single_steps_per_s']:.0f}"]], numeric_from=4),
+                 f"{r['single_steps_per_s']:.0f}"]], numeric_from=None),
         "",
         f"The grid takes {r['sequential_wall_s'] / r['grid_wall_s']:.1f}x less wall time; its "
         f"compile is {r['grid_compile_s'] / r['single_compile_s']:.2f}x one run's. Per env "

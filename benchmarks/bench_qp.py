@@ -125,7 +125,7 @@ def _markdown(rows, command):
     cells = [[str(k), str(n), op, f"{inf:.0%}", f"{a:,.0f}", f"{af:,.0f}", f"{b:,.0f}",
               f"{sp:,.0f}x", f"{ca:.2f}", f"{cb:.2f}"]
              for k, n, op, inf, a, af, b, sp, ca, cb in rows]
-    return "\n".join(lines + table(head, cells, numeric_from=len(head)))
+    return "\n".join(lines + table(head, cells, numeric_from=None))
 
 
 def main():

@@ -18,10 +18,14 @@ def write_section(path, body: str, start: str, end: str) -> None:
     path.write_text(text)
 
 
-def table(head: list[str], rows: list[list[str]], numeric_from: int = 1) -> list[str]:
+def table(head: list[str], rows: list[list[str]], numeric_from: int | None = 1) -> list[str]:
     """A Markdown table's lines: ``head``, the alignment row (columns from
-    ``numeric_from`` on right-aligned, as numbers read best) and ``rows``,
-    each a list of already formatted cells."""
-    align = ["---" if i < numeric_from else "---:" for i in range(len(head))]
-    return ["| " + " | ".join(head) + " |", "|" + "|".join(align) + "|",
-            *("| " + " | ".join(row) + " |" for row in rows)]
+    ``numeric_from`` on right-aligned, as numbers read best; None: none) and
+    ``rows``, each a list of already formatted cells."""
+    first = len(head) if numeric_from is None else numeric_from
+    align = ["---" if i < first else "---:" for i in range(len(head))]
+
+    def line(cells):
+        return "|" + "|".join(f" {c} " if c else " " for c in cells) + "|"
+
+    return [line(head), "|" + "|".join(align) + "|", *(line(row) for row in rows)]

@@ -119,11 +119,13 @@ class Config:
             averages over, those the shield corrects most (CVaR_beta,
             ``dro.upper_tail_mean``); 1 is the plain mean. ``slack`` only.
         omega_normalize: normalised-gradient ascent (see ``dro.ascent_step``).
-        omega_final_steps: ascent steps that replace the last episode's
-            ascent, against the final policy (``dro.make_worst_case``'s
-            ``finish``): all on one fixed sample of the objective, the step
-            decaying linearly from ``omega_lr`` to 0, the best iterate kept;
-            0 (the default): the last episode ascends like the others.
+        omega_final_steps: ascent steps K that replace the last episode's
+            ascent, against the final policy (dsrl only;
+            ``dro.make_worst_case``'s ``finish``): all on one fixed sample of
+            the objective, the step decaying linearly from ``omega_lr`` to
+            ``omega_lr / K``, the best iterate kept, and the last episode's
+            ``omega_loss`` is the objective there on that sample; 0 (the
+            default): the last episode ascends like the others.
         omega_final_scale: that fixed sample is this many times an ordinary
             ascent step's (``omega_samples``, ``omega_states`` and
             ``omega_shifts`` times it): one sample stands in for the

@@ -257,7 +257,8 @@ OBJECTIVES = {"return": _return_objective, "slack": _slack_objective,
 
 
 class WorstCase(NamedTuple):
-    """The optax-style pair of pure functions that owns omega."""
+    """The optax-style pure functions that own omega: ``init`` and ``update``
+    (the pair), and ``finish``, the last episode's ``update``."""
 
     init: callable  # (key, hyper=None) -> omega
     update: callable  # (omega, learner, buffer, key, hyper=None) -> (omega, last loss)
@@ -265,9 +266,10 @@ class WorstCase(NamedTuple):
 
 
 def make_worst_case(config, env) -> WorstCase:
-    """omega's ``init`` and ``update`` for ``config`` (dsrl learns it by
-    ascent on ``OBJECTIVES[config.omega_objective]``; other modes, or
-    ``omega_steps = 0``, keep the prior mean)."""
+    """omega's ``init``, ``update`` and ``finish`` for ``config`` (dsrl learns
+    it by ascent on ``OBJECTIVES[config.omega_objective]``; other modes, or
+    ``omega_steps = 0``, keep the prior mean; ``finish`` is ``update`` unless
+    ``config.omega_final_steps > 0``)."""
     center = env.disturbance_mean
     learn = config.shield == "dsrl" and config.omega_steps > 0
     loss_fn = OBJECTIVES[config.omega_objective]
@@ -302,9 +304,9 @@ def make_worst_case(config, env) -> WorstCase:
         return omega, losses[-1]
 
     steps, scale = config.omega_final_steps, config.omega_final_scale
-    final_config = config.override(omega_samples=scale * config.omega_samples,
-                                   omega_states=scale * config.omega_states,
-                                   omega_shifts=scale * config.omega_shifts)
+    final_config = None if steps == 0 else config.override(
+        omega_samples=scale * config.omega_samples, omega_states=scale * config.omega_states,
+        omega_shifts=scale * config.omega_shifts)
 
     def finish(omega, learner_state, buffer, key, hyper=None):
         if not learn or steps == 0:

@@ -4,8 +4,9 @@ An episode (paper Algorithm 1, one pass of the outer loop) is one pure
 function: a ``lax.scan`` over the horizon that acts, shields, steps, stores
 and updates, then a deterministic evaluation rollout, then the projected
 gradient ascent on the worst-case disturbance (``dsrl`` mode; the last
-episode's ascent is ``finish``'s refinement when the config asks for one). Episodes are a
-``lax.scan`` of it; seeds are ``jax.vmap`` of the whole ``train(key)``. The
+episode's ascent is ``finish``'s refinement when the config asks for one).
+Episodes are a ``lax.scan`` of it; seeds are ``jax.vmap`` of the whole
+``train(key)``. The
 host-side runner (``dsrl_jax.runner``) calls ``run_chunk`` between
 checkpoints instead of ``train`` but runs exactly the same episode function.
 """

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from dsrl_jax import configs, dro, make_actor, make_train, rollout
+from dsrl_jax import configs, dro, make_actor, make_train, rollout, train
 from dsrl_jax.experiment import runner
 
 SEEDS = 2
@@ -188,19 +188,67 @@ def test_the_final_refinement_climbs_from_the_optimistic_start_to_the_worst_case
         assert abs(float(loss) - float(objective(omega, learner, buffer, key))) <= tol
         assert float(loss) >= float(objective(start, learner, buffer, key)) - tol
 
+
+def test_the_final_refinement_keeps_the_best_iterate_it_visits(monkeypatch):
+    """On an objective whose maximum m = 0.12 lies inside the ball [-0.3, 0.3],
+    steps of 0.2 (1 - k/8) from -0.3 overshoot it and come back; the
+    refinement returns the visited iterate closest to m, not the last one.
+    The oracle replays the normalised steps (in 1-D: the gradient's sign)
+    and the projection in float64; float32 rounding of the iterates (|w| <= 0.3)
+    stays within 1e-6."""
+    m = 0.12
+    monkeypatch.setitem(dro.OBJECTIVES, "margin", lambda w, ctx: -jnp.sum((w - m) ** 2))
+    cfg = configs.get("probe").override(shield="dsrl", omega_objective="margin",
+                                        omega_final_steps=8, omega_lr=0.2)
+    center, rho = 0.0, cfg.rho
+    finish = jax.jit(dro.make_worst_case(cfg, cfg.make_env()).finish)
+    omega, loss = finish(jnp.full(1, center - rho), None, None, jax.random.PRNGKey(0))
+    w, visited = center - rho, []
+    for k in range(9):  # K + 1 iterates: the start and one after each step
+        visited.append(w)
+        if k < 8:
+            w = float(np.clip(w + 0.2 * (1 - k / 8) * np.sign(m - w), center - rho, center + rho))
+    best = max(visited, key=lambda v: -(v - m) ** 2)
+    assert best != visited[-1]  # the probe problem overshoots: last and best differ
+    np.testing.assert_allclose(float(omega[0]), best, atol=1e-6)
+    np.testing.assert_allclose(float(loss), -(best - m) ** 2, atol=1e-6)
+
+
 def test_the_final_refinement_changes_only_the_last_episodes_omega():
-    """A run with ``omega_final_steps`` is the run without it up to the last
-    episode's ascent: every earlier metric, the learner and the buffer agree
-    to the bit (the refinement reads the key the ordinary ascent would)."""
-    cfg = configs.get("probe").override(shield="dsrl", omega_objective="margin", episodes=12,
-                                        chunk_episodes=12)
+    """Trained in two chunks as the runner does (11 episodes, then the last
+    from episode 11), a run with ``omega_final_steps`` ends with omega =
+    ``finish`` of what the last episode's ascent reads: the ω of the episode
+    before, the learner and buffer after the last updates, and the ascent's
+    key. Everything else is the run without it. The two compiled programs
+    differ (one holds the refinement's branch), so XLA may order their
+    arithmetic differently: agreement to 64 float32 eps of the O(1) states
+    and metrics rather than to the bit."""
+    episodes = 12
+    cfg = configs.get("probe").override(shield="dsrl", omega_objective="margin",
+                                        episodes=episodes, chunk_episodes=episodes)
     keys = runner.seed_keys(0, SEEDS)
-    plain_state, plain = jax.jit(jax.vmap(make_train(cfg)))(keys)
-    cfg_refined = cfg.override(omega_final_steps=8)
-    state, metrics = jax.jit(jax.vmap(make_train(cfg_refined)))(keys)
+
+    def two_chunks(config):
+        fns = train.make_train_fns(config)
+        chunk = jax.jit(jax.vmap(fns.run_chunk, in_axes=(0, None, None)), static_argnums=2)
+        before, first = chunk(jax.jit(jax.vmap(fns.init))(keys), np.int32(0), episodes - 1)
+        after, last = chunk(before, np.int32(episodes - 1), 1)
+        return before, after, jax.tree.map(lambda a, b: np.concatenate([a, b], 1), first, last)
+
+    _, plain_after, plain = two_chunks(cfg)
+    refined_cfg = cfg.override(omega_final_steps=8)
+    before, after, metrics = two_chunks(refined_cfg)
+    tol = 64 * np.finfo(np.float32).eps
+    omega_metrics = ("omega", "omega_dist", "omega_loss")
     for name, values in metrics.items():
-        np.testing.assert_array_equal(np.asarray(values)[:, :-1],
-                                      np.asarray(plain[name])[:, :-1], err_msg=name)
-    for got, want in zip(jax.tree.leaves((state.learner, state.buffer)),
-                         jax.tree.leaves((plain_state.learner, plain_state.buffer)), strict=True):
-        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+        cut = -1 if name in omega_metrics else None  # the last episode's omega is refined
+        np.testing.assert_allclose(np.asarray(values)[:, :cut], np.asarray(plain[name])[:, :cut],
+                                   rtol=tol, atol=tol, err_msg=name)
+    for got, want in zip(jax.tree.leaves((after.learner, after.buffer)),
+                         jax.tree.leaves((plain_after.learner, plain_after.buffer)), strict=True):
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=tol, atol=tol)
+    finish = jax.jit(jax.vmap(dro.make_worst_case(refined_cfg, refined_cfg.make_env()).finish))
+    # The episode's key split (train.make_train_fns): the fifth key is the ascent's.
+    ascent_keys = jax.vmap(lambda k: jax.random.split(k, 5)[4])(before.key)
+    omega, _ = finish(before.omega, after.learner, after.buffer, ascent_keys)
+    np.testing.assert_allclose(np.asarray(after.omega), np.asarray(omega), atol=1e-6)
