@@ -50,8 +50,9 @@ from dsrl_jax.policy import make_actor
 MARGIN_TEMPERATURE = 0.01
 
 __all__ = ["OBJECTIVES", "WorstCase", "ascent_step", "critic_loss", "lower_tail_mean",
-           "make_worst_case", "margin_shifts", "project_ball", "return_loss", "sample_in_ball",
-           "shifted_margin", "slack_loss", "tail_count", "upper_tail_mean"]
+           "make_worst_case", "margin_shifts", "project_ball", "refinement_config",
+           "return_loss", "sample_in_ball", "shifted_margin", "slack_loss", "tail_count",
+           "upper_tail_mean"]
 
 
 def ascent_step(omega, grad, center, rho, lr, normalize: bool = True):
@@ -256,9 +257,20 @@ OBJECTIVES = {"return": _return_objective, "slack": _slack_objective,
               "critic": _critic_objective, "margin": _margin_objective}
 
 
+def refinement_config(config):
+    """The config the final refinement's objective reads: every sample count
+    of an ascent step (``omega_samples``, ``omega_states``, ``omega_shifts``)
+    times ``omega_final_scale``."""
+    scale = config.omega_final_scale
+    return config.override(omega_samples=scale * config.omega_samples,
+                           omega_states=scale * config.omega_states,
+                           omega_shifts=scale * config.omega_shifts)
+
+
 class WorstCase(NamedTuple):
     """The optax-style pure functions that own omega: ``init`` and ``update``
-    (the pair), and ``finish``, the last episode's ``update``."""
+    (the pair), and ``finish``, the last episode's ``update`` (``update``
+    itself when there is no refinement)."""
 
     init: callable  # (key, hyper=None) -> omega
     update: callable  # (omega, learner, buffer, key, hyper=None) -> (omega, last loss)
@@ -303,14 +315,10 @@ def make_worst_case(config, env) -> WorstCase:
         omega, losses = jax.lax.scan(body, omega, jax.random.split(key, config.omega_steps))
         return omega, losses[-1]
 
-    steps, scale = config.omega_final_steps, config.omega_final_scale
-    final_config = None if steps == 0 else config.override(
-        omega_samples=scale * config.omega_samples, omega_states=scale * config.omega_states,
-        omega_shifts=scale * config.omega_shifts)
+    steps = config.omega_final_steps
+    final_config = refinement_config(config) if learn and steps > 0 else None
 
     def finish(omega, learner_state, buffer, key, hyper=None):
-        if not learn or steps == 0:
-            return update(omega, learner_state, buffer, key, hyper)
         hyper = hyper_of(hyper)
         rho, params = hyper.rho, hyper.shield_params(config.shield)
         # One key for every step: the same starts, prior draws and shifts
@@ -333,4 +341,6 @@ def make_worst_case(config, env) -> WorstCase:
         better = last_loss > best_loss
         return jnp.where(better, last, best), jnp.where(better, last_loss, best_loss)
 
-    return WorstCase(init, update, finish)
+    # Without a refinement the last episode's ascent is `update` itself, the
+    # same function, so the trainer traces no branch for it.
+    return WorstCase(init, update, finish if learn and steps > 0 else update)

@@ -156,7 +156,7 @@ def make_train_fns(config: Config) -> TrainFns:
         ev = jax.vmap(evaluate)(jax.random.split(k_eval, config.eval_episodes))
 
         ascent = (omega_hat, learner_state, buffer, k_omega, hyper)
-        if config.omega_final_steps > 0:  # the last episode's ascent refines omega
+        if worst_case.finish is not worst_case.update:  # the last ascent refines omega
             # episode_index comes from the scan, unbatched under vmap: a real branch.
             omega, omega_loss_value = jax.lax.cond(episode_index == config.episodes - 1,
                                                    worst_case.finish, worst_case.update,

@@ -101,31 +101,40 @@ def margin_value(policy, seed: int, omega, episodes: int = 8, directions: int = 
     return float(rollout.soft_min(m["soft_min"], dro.MARGIN_TEMPERATURE))
 
 
+def _cosine_fn(policy, share: float, count: int):
+    """A jitted ``(actor_params, omega, params, key) -> cos(grad M, omega - c)``
+    for the policy's shield, built once per policy, share and count."""
+    env, make = policy.env, policy.make_actor
+    center = jnp.asarray(env.disturbance_mean)
+    rho = env.config.shift_size
+
+    def build():
+        def cosine(actor_params, omega, params, k):
+            k_x, k_d = jax.random.split(k)
+            s0 = jax.vmap(env.reset)(jax.random.split(k_x, count))
+            shifts = dro.margin_shifts(env, k_d, rho, count)
+            grad = jax.grad(lambda w: dro.shifted_margin(
+                env, make(actor_params), params, w, s0.pipeline_state, s0.info["disturbance"],
+                shifts, share))(omega)
+            grad = jnp.where(env.ambiguity_mask, grad, 0.0)
+            d = omega - center
+            return grad @ d / (jnp.linalg.norm(grad) * jnp.linalg.norm(d))
+
+        return jax.jit(cosine)
+
+    return ev._bound(policy, ("margin_cosine", share, count), build)
+
+
 def gradient_cosines(policy, seed: int, omega, share: float, samples: int = 16,
                      count: int = 32) -> list[float]:
     """cos(grad M, omega - c) of the margin objective at ``omega`` for ``samples``
     draws of its random sample (starts, prior draws, turned directions) as the
     ascent makes them: negative where one ascent step would move omega into
     the ball. ``share`` as ``omega_shift_share``."""
-    env = policy.env
-    actor, params = policy.actor(seed), policy.shield_params
-    center = jnp.asarray(env.disturbance_mean)
-    rho = env.config.shift_size
-
-    @jax.jit
-    def cosine(k):
-        k_x, k_d = jax.random.split(k)
-        s0 = jax.vmap(env.reset)(jax.random.split(k_x, count))
-        shifts = dro.margin_shifts(env, k_d, rho, count)
-        grad = jax.grad(lambda w: dro.shifted_margin(
-            env, actor, params, w, s0.pipeline_state, s0.info["disturbance"], shifts,
-            share))(jnp.asarray(omega))
-        grad = jnp.where(env.ambiguity_mask, grad, 0.0)
-        d = jnp.asarray(omega) - center
-        return grad @ d / (jnp.linalg.norm(grad) * jnp.linalg.norm(d))
-
+    cosine = _cosine_fn(policy, share, count)
+    params, omega = policy.seed_params(seed), jnp.asarray(omega)
     keys = jax.random.split(jax.random.PRNGKey(0), samples)
-    return [float(cosine(k)) for k in keys]
+    return [float(cosine(params, omega, k)) for k in keys]
 
 
 def diagnose(run_dir: Path, out: Path | None = None) -> dict:

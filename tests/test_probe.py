@@ -164,10 +164,7 @@ def test_the_final_refinement_climbs_from_the_optimistic_start_to_the_worst_case
     env = cfg.make_env()
     center = env.disturbance_mean
     finish = jax.jit(dro.make_worst_case(cfg, env).finish)
-    scale = cfg.omega_final_scale
-    sample_cfg = cfg.override(omega_shifts=scale * cfg.omega_shifts,
-                              omega_samples=scale * cfg.omega_samples,
-                              omega_states=scale * cfg.omega_states)
+    sample_cfg = dro.refinement_config(cfg)
     margin = dro.OBJECTIVES["margin"]
 
     @jax.jit
